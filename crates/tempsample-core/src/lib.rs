@@ -1,0 +1,11 @@
+//! tempsample-core: the pure-Rust engine behind tempsample_rs (no Python dependency).
+//!
+//! - [`rng`]: a counter-based RNG (Philox4x32-10): every random value is a pure function of
+//!   (seed, purpose, counter), so sample streams can be resumed and split without state.
+//! - [`alias`]: Vose alias tables for O(1) draws from a discrete distribution.
+//! - [`schedule`] and [`mixture`]: the temperature policy p_i ∝ (w_i n_i)^(1/tau(t)) and friends.
+//! - [`sampler`]: the global index stream over an episode table, with and without replacement.
+//! - [`partition`]: splitting global batches over ranks and DataLoader workers.
+//! - [`store`]: the sharded safetensors trajectory store (writer, mmap reader, window gather).
+
+pub mod store;

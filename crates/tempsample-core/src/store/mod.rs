@@ -1,0 +1,1 @@
+//! Sharded trajectory store (filled in by the store work).

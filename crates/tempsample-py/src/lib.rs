@@ -1,0 +1,13 @@
+//! Thin PyO3 binding over `tempsample-core`: conversions, GIL release and exceptions only.
+
+use pyo3::prelude::*;
+
+mod errors;
+mod store;
+
+#[pymodule(gil_used = false)]
+fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    store::register(m)?;
+    Ok(())
+}

@@ -1,0 +1,1 @@
+"""Trajectory store: placeholder until the store work lands."""
