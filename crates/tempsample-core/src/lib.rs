@@ -8,4 +8,16 @@
 //! - [`partition`]: splitting global batches over ranks and DataLoader workers.
 //! - [`store`]: the sharded safetensors trajectory store (writer, mmap reader, window gather).
 
+pub mod alias;
+pub mod episodes;
+pub mod error;
+pub mod mixture;
+pub mod parallel;
+pub mod partition;
+pub mod permutation;
+pub mod rng;
+pub mod sampler;
+pub mod schedule;
 pub mod store;
+
+pub use error::{Result, SampleError};

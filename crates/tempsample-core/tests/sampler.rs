@@ -1,0 +1,264 @@
+//! Statistical and determinism tests of the index stream.
+
+use tempsample_core::episodes::EpisodeTable;
+use tempsample_core::mixture::Mixture;
+use tempsample_core::sampler::{IndexSampler, SampleOut, SamplerConfig};
+use tempsample_core::schedule::{Schedule, ScheduleKind};
+
+struct Drawn {
+    task: Vec<i64>,
+    episode: Vec<i64>,
+    frame: Vec<i64>,
+    index: Vec<i64>,
+}
+
+fn draw(s: &IndexSampler, start: u64, count: usize) -> Drawn {
+    let mut d = Drawn {
+        task: vec![0; count],
+        episode: vec![0; count],
+        frame: vec![0; count],
+        index: vec![0; count],
+    };
+    s.sample_into(
+        start,
+        SampleOut {
+            task_index: &mut d.task,
+            episode_index: &mut d.episode,
+            frame_index: &mut d.frame,
+            index: &mut d.index,
+        },
+    )
+    .unwrap();
+    d
+}
+
+/// Three tasks: 3000, 50 and 50 frames in episodes of assorted lengths.
+fn table() -> EpisodeTable {
+    let mut lengths = vec![];
+    let mut tasks = vec![];
+    for i in 0..60 {
+        lengths.push(40 + (i % 21));
+        tasks.push(0);
+    }
+    let used: i64 = lengths.iter().sum();
+    lengths.push(3000 - used);
+    tasks.push(0);
+    for (len, task) in [(20, 1), (30, 1), (7, 2), (43, 2)] {
+        lengths.push(len);
+        tasks.push(task);
+    }
+    EpisodeTable::new(&lengths, &tasks, None).unwrap()
+}
+
+fn sampler(mixture: Mixture, total: u64, replacement: bool, seed: u64) -> IndexSampler {
+    IndexSampler::new(
+        table(),
+        mixture,
+        SamplerConfig {
+            total_samples: total,
+            seed,
+            replacement,
+            segment_size: None,
+        },
+    )
+    .unwrap()
+}
+
+fn chi_square(counts: &[f64], probs: &[f64]) -> f64 {
+    let n: f64 = counts.iter().sum();
+    counts
+        .iter()
+        .zip(probs)
+        .filter(|(_, &p)| p > 0.0)
+        .map(|(&c, &p)| (c - n * p).powi(2) / (n * p))
+        .sum()
+}
+
+#[test]
+fn task_frequencies_fit_the_formula() {
+    let sizes = [3000.0, 50.0, 50.0];
+    for tau in [1.0, 2.0, 5.0, 1e6] {
+        let m = Mixture::temperature(&sizes, Schedule::constant(tau).unwrap(), None).unwrap();
+        for replacement in [true, false] {
+            let s = sampler(m.clone(), 1_000_000, replacement, 7);
+            let d = draw(&s, 0, 1_000_000);
+            let mut counts = [0f64; 3];
+            for &t in &d.task {
+                counts[t as usize] += 1.0;
+            }
+            let raw: Vec<f64> = sizes.iter().map(|n: &f64| n.powf(1.0 / tau)).collect();
+            let z: f64 = raw.iter().sum();
+            let p: Vec<f64> = raw.iter().map(|r| r / z).collect();
+            // 2 dof: P(chi2 > 13.8) = 0.001.
+            let chi2 = chi_square(&counts, &p);
+            assert!(
+                chi2 < 13.8,
+                "tau {tau}: chi2 {chi2}, counts {counts:?}, p {p:?}"
+            );
+        }
+    }
+}
+
+#[test]
+fn frequencies_inside_schedule_segments_follow_the_segment() {
+    let sizes = [3000.0, 50.0, 50.0];
+    let sched = Schedule::new(ScheduleKind::Cosine, 1.0, 5.0).unwrap();
+    let m = Mixture::temperature(&sizes, sched, None).unwrap();
+    // 10 segments of 200k samples each.
+    let s = IndexSampler::new(
+        table(),
+        m.clone(),
+        SamplerConfig {
+            total_samples: 2_000_000,
+            seed: 1,
+            replacement: true,
+            segment_size: Some(200_000),
+        },
+    )
+    .unwrap();
+    for segment in [0u64, 4, 9] {
+        let d = draw(&s, segment * 200_000, 200_000);
+        let mut counts = [0f64; 3];
+        for &t in &d.task {
+            counts[t as usize] += 1.0;
+        }
+        let p = m.probabilities(s.segment_progress(segment)).unwrap();
+        let chi2 = chi_square(&counts, &p);
+        assert!(chi2 < 13.8, "segment {segment}: chi2 {chi2}");
+        assert_eq!(s.probabilities_at(segment * 200_000 + 5).unwrap().len(), 3);
+    }
+    // Early segments favour task 0 more than late ones.
+    assert!(s.probabilities_at(0).unwrap()[0] > s.probabilities_at(1_999_999).unwrap()[0]);
+}
+
+#[test]
+fn uniform_within_a_task_with_replacement() {
+    let m = Mixture::weights(&[1.0, 0.0, 0.0]).unwrap();
+    let s = sampler(m, 1, true, 3);
+    let d = draw(&s, 0, 600_000);
+    let mut counts = vec![0f64; 3000];
+    for &i in &d.index {
+        counts[i as usize] += 1.0;
+    }
+    let p = vec![1.0 / 3000.0; 3000];
+    // 2999 dof: mean 2999, sd ~77.5; 4 sd margin.
+    let chi2 = chi_square(&counts, &p);
+    assert!(chi2 < 2999.0 + 4.0 * 77.5, "chi2 {chi2}");
+}
+
+#[test]
+fn without_replacement_covers_each_task_once_per_epoch() {
+    let m = Mixture::uniform(&[3000.0, 50.0, 50.0]).unwrap();
+    let s = sampler(m, 100_000, false, 5);
+    let d = draw(&s, 0, 30_000);
+    let starts = s.table().episode_starts().to_vec();
+    let mut per_task: Vec<Vec<i64>> = vec![vec![]; 3];
+    for i in 0..d.task.len() {
+        let (t, e, f, idx) = (d.task[i], d.episode[i], d.frame[i], d.index[i]);
+        assert_eq!(starts[e as usize] as i64 + f, idx);
+        assert_eq!(s.table().episode_tasks()[e as usize] as i64, t);
+        per_task[t as usize].push(idx);
+    }
+    for (t, seq) in per_task.iter().enumerate() {
+        let n = s.table().task_frames()[t] as usize;
+        let full = seq.len() / n;
+        assert!(full >= 1, "task {t} drew {} of {n}", seq.len());
+        let mut epochs = vec![];
+        for e in 0..full {
+            let mut chunk = seq[e * n..(e + 1) * n].to_vec();
+            epochs.push(chunk.clone());
+            chunk.sort();
+            chunk.dedup();
+            assert_eq!(chunk.len(), n, "task {t} epoch {e} repeats a frame");
+        }
+        if full >= 2 {
+            assert_ne!(epochs[0], epochs[1], "task {t}: epochs reuse one order");
+        }
+    }
+}
+
+#[test]
+fn results_do_not_depend_on_call_order_or_split() {
+    let sizes = [3000.0, 50.0, 50.0];
+    let sched = Schedule::new(ScheduleKind::Cosine, 1.0, 5.0).unwrap();
+    for replacement in [false, true] {
+        let m = Mixture::temperature(&sizes, sched, None).unwrap();
+        let whole = draw(&sampler(m.clone(), 300_000, replacement, 9), 0, 300_000);
+        // Fresh sampler, asked out of order and in odd pieces (the large piece runs parallel).
+        let s = sampler(m, 300_000, replacement, 9);
+        let late = draw(&s, 250_000, 50_000);
+        let early = draw(&s, 0, 1234);
+        let middle = draw(&s, 1234, 248_766);
+        assert_eq!(late.index, whole.index[250_000..].to_vec());
+        assert_eq!(early.index, whole.index[..1234].to_vec());
+        assert_eq!(middle.index, whole.index[1234..250_000].to_vec());
+        assert_eq!(middle.task, whole.task[1234..250_000].to_vec());
+    }
+}
+
+#[test]
+fn checkpoints_are_validated_and_used() {
+    let m = Mixture::proportional(&[3000.0, 50.0, 50.0]).unwrap();
+    let s = sampler(m.clone(), 10_000, false, 2);
+    let cursors = s.cursors_at(5000).unwrap();
+    assert_eq!(cursors.iter().sum::<u64>(), 5000);
+    let fresh = sampler(m, 10_000, false, 2);
+    fresh.insert_checkpoint(5000, cursors.clone()).unwrap();
+    assert_eq!(draw(&fresh, 5000, 100).index, draw(&s, 5000, 100).index);
+    let mut bad = cursors.clone();
+    bad[0] += 1;
+    assert!(fresh.insert_checkpoint(5000, bad).is_err());
+    assert!(fresh.insert_checkpoint(5000, vec![5000]).is_err());
+}
+
+/// Pinned outputs: a refactor that changes any experiment's data order fails here.
+#[test]
+fn value_stability() {
+    let sizes = [3000.0, 50.0, 50.0];
+    let sched = Schedule::new(ScheduleKind::Cosine, 1.0, 5.0).unwrap();
+    let m = Mixture::temperature(&sizes, sched, None).unwrap();
+    let without = draw(&sampler(m.clone(), 1000, false, 0), 0, 8).index;
+    let with = draw(&sampler(m, 1000, true, 0), 0, 8).index;
+    assert_eq!(
+        without,
+        vec![2142, 2712, 1942, 1429, 1160, 2077, 1112, 2466],
+        "without"
+    );
+    assert_eq!(
+        with,
+        vec![1816, 111, 815, 1280, 2750, 1066, 103, 1357],
+        "with"
+    );
+}
+
+#[test]
+fn seeds_differ_and_config_errors() {
+    let m = Mixture::proportional(&[3000.0, 50.0, 50.0]).unwrap();
+    assert_ne!(
+        draw(&sampler(m.clone(), 100, true, 1), 0, 50).index,
+        draw(&sampler(m.clone(), 100, true, 2), 0, 50).index
+    );
+    assert_ne!(
+        sampler(m.clone(), 100, true, 1).fingerprint(),
+        sampler(m.clone(), 100, true, 2).fingerprint()
+    );
+    let cfg = SamplerConfig {
+        total_samples: 0,
+        seed: 0,
+        replacement: true,
+        segment_size: None,
+    };
+    assert!(IndexSampler::new(table(), m.clone(), cfg).is_err());
+    let two = Mixture::proportional(&[1.0, 1.0]).unwrap();
+    let cfg = SamplerConfig {
+        total_samples: 10,
+        seed: 0,
+        replacement: true,
+        segment_size: None,
+    };
+    assert!(IndexSampler::new(table(), two, cfg.clone()).is_err());
+    // A task with weight but no frames cannot be sampled.
+    let empty_task = EpisodeTable::new(&[5], &[0], Some(2)).unwrap();
+    let m2 = Mixture::weights(&[1.0, 1.0]).unwrap();
+    assert!(IndexSampler::new(empty_task, m2, cfg).is_err());
+}
