@@ -1,6 +1,20 @@
-"""tempsample_rs: temperature-scheduled, exact, resumable multi-task sampling for robot learning."""
+"""tempsample_rs: temperature-scheduled, exact, resumable multi-task sampling for robot learning.
 
+The core import needs only numpy. ``tempsample_rs.torch`` (torch) and ``tempsample_rs.sim``
+(mujoco) are imported on demand.
+"""
+
+from tempsample_rs._core import IndexSampler, Schedule, TaskMixture, __version__, rank_slice
 from tempsample_rs.errors import *  # noqa: F401,F403
 from tempsample_rs.errors import __all__ as _error_names
+from tempsample_rs.mixtures import task_sizes
 
-__all__ = [*_error_names]
+__all__ = [
+    "IndexSampler",
+    "Schedule",
+    "TaskMixture",
+    "__version__",
+    "rank_slice",
+    "task_sizes",
+    *_error_names,
+]

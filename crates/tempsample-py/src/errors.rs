@@ -5,6 +5,7 @@
 
 use pyo3::exceptions::PyRuntimeError;
 use pyo3::prelude::*;
+use tempsample_core::SampleError;
 
 /// Builds an instance of `tempsample_rs.errors.<class>` carrying `message`.
 pub fn py_error(class: &str, message: impl Into<String>) -> PyErr {
@@ -19,4 +20,33 @@ pub fn py_error(class: &str, message: impl Into<String>) -> PyErr {
             Err(_) => PyRuntimeError::new_err(format!("{class}: {message}")),
         }
     })
+}
+
+/// The Python class for each engine error.
+pub fn sample_error(err: SampleError) -> PyErr {
+    let class = match &err {
+        SampleError::Empty { .. }
+        | SampleError::NanWeight { .. }
+        | SampleError::NegativeWeight { .. }
+        | SampleError::InfiniteWeight { .. }
+        | SampleError::ZeroSum { .. }
+        | SampleError::TooMany { .. } => "InvalidWeightsError",
+        SampleError::InvalidTemperature { .. } => "InvalidTemperatureError",
+        SampleError::InvalidSchedule(_) => "InvalidScheduleError",
+        SampleError::InvalidMixture(_) => "InvalidMixtureError",
+        SampleError::InvalidEpisodeTable(_) => "InvalidEpisodeTableError",
+        _ => "InvalidArgumentError",
+    };
+    py_error(class, err.to_string())
+}
+
+/// `Result<T, SampleError>` -> `PyResult<T>`.
+pub trait IntoPy<T> {
+    fn py(self) -> PyResult<T>;
+}
+
+impl<T> IntoPy<T> for Result<T, SampleError> {
+    fn py(self) -> PyResult<T> {
+        self.map_err(sample_error)
+    }
 }

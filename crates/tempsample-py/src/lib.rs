@@ -2,12 +2,15 @@
 
 use pyo3::prelude::*;
 
+mod convert;
+mod engine;
 mod errors;
 mod store;
 
 #[pymodule(gil_used = false)]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    engine::register(m)?;
     store::register(m)?;
     Ok(())
 }

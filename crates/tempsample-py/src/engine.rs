@@ -1,0 +1,520 @@
+//! Python classes over the sampling engine: Schedule, TaskMixture, IndexSampler.
+
+use crate::convert::{f64_vec, i64_vec, non_negative};
+use crate::errors::{py_error, IntoPy};
+use numpy::{PyArray1, PyArrayMethods};
+use pyo3::prelude::*;
+use pyo3::types::{PyDict, PyTuple};
+use pyo3::BoundObject;
+use tempsample_core::episodes::EpisodeTable;
+use tempsample_core::mixture::Mixture;
+use tempsample_core::partition;
+use tempsample_core::sampler::{self, SampleOut, SamplerConfig};
+use tempsample_core::schedule::{self, ScheduleKind};
+
+/// A temperature schedule tau(t) over training progress t in [0, 1] (clamped).
+///
+/// Build one with `Schedule.constant(tau)`, `.linear(start, end)`, `.cosine(start, end)`
+/// (the paper's default is `cosine(1, 5)`), `.exponential(start, end)` or
+/// `Schedule.parse("cosine:1:5")`. Temperatures must be finite and > 0.
+#[pyclass(module = "tempsample_rs._core", frozen, eq)]
+#[derive(Clone, PartialEq)]
+pub struct Schedule {
+    pub inner: schedule::Schedule,
+}
+
+#[pymethods]
+impl Schedule {
+    #[staticmethod]
+    fn constant(tau: f64) -> PyResult<Self> {
+        Ok(Self {
+            inner: schedule::Schedule::constant(tau).py()?,
+        })
+    }
+
+    #[staticmethod]
+    fn linear(start: f64, end: f64) -> PyResult<Self> {
+        Self::make(ScheduleKind::Linear, start, end)
+    }
+
+    #[staticmethod]
+    fn cosine(start: f64, end: f64) -> PyResult<Self> {
+        Self::make(ScheduleKind::Cosine, start, end)
+    }
+
+    #[staticmethod]
+    fn exponential(start: f64, end: f64) -> PyResult<Self> {
+        Self::make(ScheduleKind::Exponential, start, end)
+    }
+
+    /// Parses `KIND:START:END` (e.g. `cosine:1:5`), `constant:TAU` or a bare number.
+    #[staticmethod]
+    fn parse(spec: &str) -> PyResult<Self> {
+        Ok(Self {
+            inner: schedule::Schedule::parse(spec).py()?,
+        })
+    }
+
+    /// tau at `progress` (a float, or an array of them -> float64 array).
+    fn temperature<'py>(&self, py: Python<'py>, progress: &Bound<'py, PyAny>) -> PyResult<Py<PyAny>> {
+        if let Ok(t) = progress.extract::<f64>() {
+            return Ok(self.inner.temperature(t).py()?.into_pyobject(py)?.into_any().unbind());
+        }
+        let ts = f64_vec(py, progress, "progress")?;
+        let taus = ts
+            .iter()
+            .map(|&t| self.inner.temperature(t))
+            .collect::<Result<Vec<f64>, _>>()
+            .py()?;
+        Ok(PyArray1::from_vec(py, taus).into_any().unbind())
+    }
+
+    #[getter]
+    fn kind(&self) -> &'static str {
+        self.inner.kind().name()
+    }
+
+    #[getter]
+    fn start(&self) -> f64 {
+        self.inner.start()
+    }
+
+    #[getter]
+    fn end(&self) -> f64 {
+        self.inner.end()
+    }
+
+    /// The spec string `parse` accepts.
+    #[getter]
+    fn spec(&self) -> String {
+        self.inner.to_string()
+    }
+
+    fn __repr__(&self) -> String {
+        format!("Schedule.parse({:?})", self.inner.to_string())
+    }
+
+    fn __reduce__<'py>(slf: &Bound<'py, Self>) -> PyResult<(Bound<'py, PyAny>, (String,))> {
+        Ok((slf.get_type().getattr("parse")?, (slf.get().inner.to_string(),)))
+    }
+}
+
+impl Schedule {
+    fn make(kind: ScheduleKind, start: f64, end: f64) -> PyResult<Self> {
+        Ok(Self {
+            inner: schedule::Schedule::new(kind, start, end).py()?,
+        })
+    }
+}
+
+/// How likely each task is at each point of training.
+///
+/// Constructors (sizes are per-task frame or episode counts; any numeric array or sequence):
+/// `TaskMixture.temperature(sizes, tau_or_schedule, base_weights=None)`:
+/// p_i ∝ (w_i n_i)^(1/tau(t)); `.proportional(sizes)` (tau = 1); `.uniform(sizes)` (every task
+/// with data equally); `.weights(weights)` (explicit, e.g. ReMix); `.unimax(sizes, budget,
+/// max_epochs)`.
+#[pyclass(module = "tempsample_rs._core", frozen)]
+pub struct TaskMixture {
+    pub inner: Mixture,
+    /// (constructor name, args) for pickling.
+    recipe: (String, Py<PyTuple>),
+}
+
+#[pymethods]
+impl TaskMixture {
+    #[staticmethod]
+    #[pyo3(signature = (sizes, tau, base_weights=None))]
+    fn temperature(
+        py: Python<'_>,
+        sizes: &Bound<'_, PyAny>,
+        tau: &Bound<'_, PyAny>,
+        base_weights: Option<&Bound<'_, PyAny>>,
+    ) -> PyResult<Self> {
+        let n = f64_vec(py, sizes, "sizes")?;
+        let sched = if let Ok(s) = tau.cast::<Schedule>() {
+            s.get().inner
+        } else if let Ok(t) = tau.extract::<f64>() {
+            schedule::Schedule::constant(t).py()?
+        } else if let Ok(spec) = tau.extract::<String>() {
+            schedule::Schedule::parse(&spec).py()?
+        } else {
+            return Err(py_error(
+                "InvalidArgumentError",
+                format!(
+                    "tau must be a number, a Schedule or a spec like 'cosine:1:5', got {}",
+                    tau.get_type().name()?
+                ),
+            ));
+        };
+        let w = base_weights
+            .map(|b| f64_vec(py, b, "base_weights"))
+            .transpose()?;
+        let inner = Mixture::temperature(&n, sched, w.as_deref()).py()?;
+        let sched_obj = Py::new(py, Schedule { inner: sched })?;
+        let w_obj = w.into_pyobject(py)?;
+        Self::with_recipe(py, inner, "temperature", (n, sched_obj, w_obj))
+    }
+
+    #[staticmethod]
+    fn proportional(py: Python<'_>, sizes: &Bound<'_, PyAny>) -> PyResult<Self> {
+        let n = f64_vec(py, sizes, "sizes")?;
+        Self::with_recipe(py, Mixture::proportional(&n).py()?, "proportional", (n,))
+    }
+
+    #[staticmethod]
+    fn uniform(py: Python<'_>, sizes: &Bound<'_, PyAny>) -> PyResult<Self> {
+        let n = f64_vec(py, sizes, "sizes")?;
+        Self::with_recipe(py, Mixture::uniform(&n).py()?, "uniform", (n,))
+    }
+
+    #[staticmethod]
+    fn weights(py: Python<'_>, weights: &Bound<'_, PyAny>) -> PyResult<Self> {
+        let w = f64_vec(py, weights, "weights")?;
+        Self::with_recipe(py, Mixture::weights(&w).py()?, "weights", (w,))
+    }
+
+    #[staticmethod]
+    #[pyo3(signature = (sizes, budget, max_epochs))]
+    fn unimax(py: Python<'_>, sizes: &Bound<'_, PyAny>, budget: f64, max_epochs: f64) -> PyResult<Self> {
+        let n = f64_vec(py, sizes, "sizes")?;
+        let inner = Mixture::unimax(&n, budget, max_epochs).py()?;
+        Self::with_recipe(py, inner, "unimax", (n, budget, max_epochs))
+    }
+
+    /// Normalised task probabilities at training progress `progress` in [0, 1].
+    #[pyo3(signature = (progress=0.0))]
+    fn probabilities<'py>(&self, py: Python<'py>, progress: f64) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        Ok(PyArray1::from_vec(py, self.inner.probabilities(progress).py()?))
+    }
+
+    #[getter]
+    fn num_tasks(&self) -> usize {
+        self.inner.num_tasks()
+    }
+
+    /// `temperature`, `proportional`, `uniform`, `weights` or `unimax`.
+    #[getter]
+    fn policy(&self) -> &'static str {
+        self.inner.policy()
+    }
+
+    #[getter]
+    fn schedule(&self) -> Option<Schedule> {
+        self.inner.schedule().map(|inner| Schedule { inner })
+    }
+
+    /// Whether the probabilities are the same throughout training.
+    #[getter]
+    fn is_static(&self) -> bool {
+        self.inner.is_static()
+    }
+
+    /// A stable description of the policy and its parameters.
+    fn describe(&self) -> String {
+        self.inner.describe()
+    }
+
+    fn __repr__(&self) -> String {
+        let sched = self
+            .inner
+            .schedule()
+            .map(|s| format!(", schedule={s}"))
+            .unwrap_or_default();
+        format!(
+            "TaskMixture(policy={}, num_tasks={}{sched})",
+            self.inner.policy(),
+            self.inner.num_tasks()
+        )
+    }
+
+    fn __reduce__<'py>(slf: &Bound<'py, Self>) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyTuple>)> {
+        let (name, args) = &slf.get().recipe;
+        Ok((slf.get_type().getattr(name.as_str())?, args.bind(slf.py()).clone()))
+    }
+}
+
+impl TaskMixture {
+    fn with_recipe<'py, A: IntoPyObject<'py, Target = PyTuple>>(
+        py: Python<'py>,
+        inner: Mixture,
+        name: &str,
+        args: A,
+    ) -> PyResult<Self> {
+        let args = args.into_pyobject(py).map_err(Into::into)?.unbind();
+        Ok(Self {
+            inner,
+            recipe: (name.to_string(), args),
+        })
+    }
+}
+
+/// The global sample stream over an episode table.
+///
+/// `IndexSampler(episode_lengths, episode_tasks, mixture, total_samples, seed=0,
+/// replacement=False, segment_size=None, num_tasks=None)`. Sample g's values are a pure function
+/// of (table, mixture, total_samples, seed, replacement, segment_size): `sample(start, count)`
+/// returns the same arrays whatever was called before, in any process. `total_samples` is the
+/// length of training (schedule progress is g / total_samples); samples past it use the end
+/// temperature. `segment_size` (default ceil(total / 1000)) is how many consecutive samples
+/// share one alias table. `num_tasks` defaults to 1 + the largest task id.
+#[pyclass(module = "tempsample_rs._core", frozen)]
+pub struct IndexSampler {
+    pub inner: sampler::IndexSampler,
+    mixture: Py<TaskMixture>,
+}
+
+#[pymethods]
+impl IndexSampler {
+    #[new]
+    #[pyo3(signature = (episode_lengths, episode_tasks, mixture, total_samples, seed=0, replacement=false, segment_size=None, num_tasks=None))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        py: Python<'_>,
+        episode_lengths: &Bound<'_, PyAny>,
+        episode_tasks: &Bound<'_, PyAny>,
+        mixture: Py<TaskMixture>,
+        total_samples: i64,
+        seed: i64,
+        replacement: bool,
+        segment_size: Option<i64>,
+        num_tasks: Option<i64>,
+    ) -> PyResult<Self> {
+        let lengths = i64_vec(py, episode_lengths, "episode_lengths")?;
+        let tasks = i64_vec(py, episode_tasks, "episode_tasks")?;
+        let num_tasks = num_tasks
+            .map(|n| non_negative(n, "num_tasks").map(|n| n as usize))
+            .transpose()?;
+        let total_samples = non_negative(total_samples, "total_samples")?;
+        let seed = non_negative(seed, "seed")?;
+        let segment_size = segment_size
+            .map(|s| non_negative(s, "segment_size"))
+            .transpose()?;
+        let mix = mixture.get().inner.clone();
+        let inner = py
+            .detach(move || {
+                let table = EpisodeTable::new(&lengths, &tasks, num_tasks)?;
+                sampler::IndexSampler::new(
+                    table,
+                    mix,
+                    SamplerConfig {
+                        total_samples,
+                        seed,
+                        replacement,
+                        segment_size,
+                    },
+                )
+            })
+            .py()?;
+        Ok(Self { inner, mixture })
+    }
+
+    /// Samples `start .. start + count` as a dict of int64 arrays:
+    /// `task_index, episode_index, frame_index` (within the episode) and `index` (global frame id).
+    fn sample<'py>(&self, py: Python<'py>, start: i64, count: i64) -> PyResult<Bound<'py, PyDict>> {
+        let start = non_negative(start, "start")?;
+        let count = non_negative(count, "count")? as usize;
+        let arrays: Vec<Bound<'py, PyArray1<i64>>> =
+            (0..4).map(|_| PyArray1::zeros(py, count, false)).collect();
+        {
+            let mut views: Vec<_> = arrays.iter().map(|a| a.readwrite()).collect();
+            let mut slices = views.iter_mut().map(|v| v.as_slice_mut().expect("fresh arrays are contiguous"));
+            let (t, e, f, i) = (
+                slices.next().unwrap(),
+                slices.next().unwrap(),
+                slices.next().unwrap(),
+                slices.next().unwrap(),
+            );
+            py.detach(|| {
+                self.inner.sample_into(
+                    start,
+                    SampleOut {
+                        task_index: t,
+                        episode_index: e,
+                        frame_index: f,
+                        index: i,
+                    },
+                )
+            })
+            .py()?;
+        }
+        let out = PyDict::new(py);
+        for (name, arr) in ["task_index", "episode_index", "frame_index", "index"]
+            .iter()
+            .zip(arrays)
+        {
+            out.set_item(name, arr)?;
+        }
+        Ok(out)
+    }
+
+    /// Task indices only (int64) of samples `start .. start + count`: the cheap part of `sample`.
+    fn sample_tasks<'py>(&self, py: Python<'py>, start: i64, count: i64) -> PyResult<Bound<'py, PyArray1<i64>>> {
+        let start = non_negative(start, "start")?;
+        let count = non_negative(count, "count")? as usize;
+        let arr = PyArray1::zeros(py, count, false);
+        {
+            let mut view = arr.readwrite();
+            let out = view.as_slice_mut().expect("fresh arrays are contiguous");
+            py.detach(|| self.inner.sample_tasks(start, out)).py()?;
+        }
+        Ok(arr)
+    }
+
+    /// Per-task draw counts (int64) over samples `start .. end`.
+    fn task_counts<'py>(&self, py: Python<'py>, start: i64, end: i64) -> PyResult<Bound<'py, PyArray1<i64>>> {
+        let start = non_negative(start, "start")?;
+        let end = non_negative(end, "end")?.max(start);
+        let counts = py.detach(|| self.inner.count_tasks(start, end)).py()?;
+        Ok(PyArray1::from_vec(py, counts.into_iter().map(|c| c as i64).collect()))
+    }
+
+    /// Per-task cursors at `position` (draws of each task before it), for checkpoints.
+    fn cursors(&self, py: Python<'_>, position: i64) -> PyResult<Vec<u64>> {
+        let position = non_negative(position, "position")?;
+        py.detach(|| self.inner.cursors_at(position)).py()
+    }
+
+    /// Installs cursors saved by `cursors(position)` so resuming needs no replay. They are checked
+    /// (one per task, summing to `position`); the fingerprint guards the rest.
+    fn set_cursors(&self, py: Python<'_>, position: i64, cursors: &Bound<'_, PyAny>) -> PyResult<()> {
+        let position = non_negative(position, "position")?;
+        let values = i64_vec(py, cursors, "cursors")?
+            .into_iter()
+            .map(|c| non_negative(c, "cursors entry"))
+            .collect::<PyResult<Vec<u64>>>()?;
+        self.inner.insert_checkpoint(position, values).py()
+    }
+
+    /// Task probabilities used for sample `g`.
+    fn probabilities_at<'py>(&self, py: Python<'py>, g: i64) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        let g = non_negative(g, "g")?;
+        Ok(PyArray1::from_vec(py, self.inner.probabilities_at(g).py()?))
+    }
+
+    /// Training progress at which segment `segment`'s probabilities are evaluated.
+    fn segment_progress(&self, segment: i64) -> PyResult<f64> {
+        Ok(self.inner.segment_progress(non_negative(segment, "segment")?))
+    }
+
+    #[getter]
+    fn mixture(&self, py: Python<'_>) -> Py<TaskMixture> {
+        self.mixture.clone_ref(py)
+    }
+
+    #[getter]
+    fn total_samples(&self) -> u64 {
+        self.inner.config().total_samples
+    }
+
+    #[getter]
+    fn seed(&self) -> u64 {
+        self.inner.config().seed
+    }
+
+    #[getter]
+    fn replacement(&self) -> bool {
+        self.inner.config().replacement
+    }
+
+    #[getter]
+    fn segment_size(&self) -> u64 {
+        self.inner.segment_size()
+    }
+
+    #[getter]
+    fn num_tasks(&self) -> usize {
+        self.inner.table().num_tasks()
+    }
+
+    #[getter]
+    fn num_episodes(&self) -> usize {
+        self.inner.table().num_episodes()
+    }
+
+    #[getter]
+    fn num_frames(&self) -> u64 {
+        self.inner.table().num_frames()
+    }
+
+    /// Frames per task (int64).
+    #[getter]
+    fn task_frames<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<i64>> {
+        PyArray1::from_vec(py, self.inner.table().task_frames().iter().map(|&x| x as i64).collect())
+    }
+
+    /// Episode lengths (int64).
+    #[getter]
+    fn episode_lengths<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<i64>> {
+        let starts = self.inner.table().episode_starts();
+        PyArray1::from_vec(py, starts.windows(2).map(|w| (w[1] - w[0]) as i64).collect())
+    }
+
+    /// Episode task ids (int64).
+    #[getter]
+    fn episode_tasks<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<i64>> {
+        PyArray1::from_vec(py, self.inner.table().episode_tasks().iter().map(|&x| x as i64).collect())
+    }
+
+    /// A hex digest of everything the stream depends on (checked on resume).
+    #[getter]
+    fn fingerprint(&self) -> String {
+        self.inner.fingerprint().to_string()
+    }
+
+    /// Bytes held by the index (episode table and cached alias tables), not per frame.
+    #[getter]
+    fn memory_bytes(&self) -> usize {
+        self.inner.memory_bytes()
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "IndexSampler(num_episodes={}, num_frames={}, num_tasks={}, total_samples={}, seed={}, replacement={})",
+            self.inner.table().num_episodes(),
+            self.inner.table().num_frames(),
+            self.inner.table().num_tasks(),
+            self.inner.config().total_samples,
+            self.inner.config().seed,
+            self.inner.config().replacement
+        )
+    }
+
+    fn __reduce__<'py>(slf: &Bound<'py, Self>) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyTuple>)> {
+        let py = slf.py();
+        let me = slf.get();
+        let cfg = me.inner.config();
+        let args = (
+            me.episode_lengths(py),
+            me.episode_tasks(py),
+            me.mixture.clone_ref(py),
+            cfg.total_samples,
+            cfg.seed,
+            cfg.replacement,
+            me.inner.segment_size(),
+            me.inner.table().num_tasks(),
+        )
+            .into_pyobject(py)?;
+        Ok((slf.get_type().into_any(), args))
+    }
+}
+
+/// `(start, count)` of rank `rank`'s contiguous part of global batch `step` (DESIGN.md).
+#[pyfunction]
+pub fn rank_slice(step: i64, global_batch_size: i64, world_size: i64, rank: i64) -> PyResult<(u64, u64)> {
+    partition::rank_slice(
+        non_negative(step, "step")?,
+        non_negative(global_batch_size, "global_batch_size")?,
+        non_negative(world_size, "world_size")?,
+        non_negative(rank, "rank")?,
+    )
+    .py()
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<Schedule>()?;
+    m.add_class::<TaskMixture>()?;
+    m.add_class::<IndexSampler>()?;
+    m.add_function(wrap_pyfunction!(rank_slice, m)?)?;
+    Ok(())
+}
