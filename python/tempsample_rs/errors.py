@@ -32,7 +32,7 @@ class TempsampleError(Exception):
 
 
 class InvalidWeightsError(TempsampleError, ValueError):
-    """Weights or sizes that cannot define a distribution: empty, NaN, negative, infinite, zero sum."""
+    """Weights or sizes that define no distribution: empty, NaN, negative, infinite, zero sum."""
 
 
 class InvalidTemperatureError(TempsampleError, ValueError):
@@ -48,7 +48,7 @@ class InvalidMixtureError(TempsampleError, ValueError):
 
 
 class InvalidEpisodeTableError(TempsampleError, ValueError):
-    """Episode lengths / tasks that do not form a valid table (lengths <= 0, unknown task ids, ...)."""
+    """Episode lengths / tasks that form no valid table (lengths <= 0, unknown task ids, ...)."""
 
 
 class InvalidArgumentError(TempsampleError, ValueError):
@@ -91,7 +91,7 @@ class GatherIndexError(StoreError, IndexError):
 
 
 class ResumeStateError(TempsampleError, ValueError):
-    """A state dict that does not match this sampler/dataset (other store, seed, schedule, version)."""
+    """A state dict that does not match this sampler (other store, seed, schedule, version)."""
 
 
 class IngestError(TempsampleError):

@@ -30,9 +30,11 @@ impl ScheduleKind {
             "linear" | "lin" => Self::Linear,
             "cosine" | "cos" => Self::Cosine,
             "exponential" | "exp" | "geometric" => Self::Exponential,
-            other => return Err(SampleError::InvalidSchedule(format!(
+            other => {
+                return Err(SampleError::InvalidSchedule(format!(
                 "unknown schedule kind {other:?}; expected constant, linear, cosine or exponential"
-            ))),
+            )))
+            }
         })
     }
 }

@@ -3,7 +3,11 @@
 use crate::errors::py_error;
 use pyo3::prelude::*;
 
-fn as_numpy<'py>(py: Python<'py>, obj: &Bound<'py, PyAny>, field: &str) -> PyResult<Bound<'py, PyAny>> {
+fn as_numpy<'py>(
+    py: Python<'py>,
+    obj: &Bound<'py, PyAny>,
+    field: &str,
+) -> PyResult<Bound<'py, PyAny>> {
     let np = py.import("numpy")?;
     let arr = np.call_method1("asarray", (obj,)).map_err(|e| {
         py_error(

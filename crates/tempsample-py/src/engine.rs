@@ -56,9 +56,19 @@ impl Schedule {
     }
 
     /// tau at `progress` (a float, or an array of them -> float64 array).
-    fn temperature<'py>(&self, py: Python<'py>, progress: &Bound<'py, PyAny>) -> PyResult<Py<PyAny>> {
+    fn temperature<'py>(
+        &self,
+        py: Python<'py>,
+        progress: &Bound<'py, PyAny>,
+    ) -> PyResult<Py<PyAny>> {
         if let Ok(t) = progress.extract::<f64>() {
-            return Ok(self.inner.temperature(t).py()?.into_pyobject(py)?.into_any().unbind());
+            return Ok(self
+                .inner
+                .temperature(t)
+                .py()?
+                .into_pyobject(py)?
+                .into_any()
+                .unbind());
         }
         let ts = f64_vec(py, progress, "progress")?;
         let taus = ts
@@ -95,7 +105,10 @@ impl Schedule {
     }
 
     fn __reduce__<'py>(slf: &Bound<'py, Self>) -> PyResult<(Bound<'py, PyAny>, (String,))> {
-        Ok((slf.get_type().getattr("parse")?, (slf.get().inner.to_string(),)))
+        Ok((
+            slf.get_type().getattr("parse")?,
+            (slf.get().inner.to_string(),),
+        ))
     }
 }
 
@@ -176,7 +189,12 @@ impl TaskMixture {
 
     #[staticmethod]
     #[pyo3(signature = (sizes, budget, max_epochs))]
-    fn unimax(py: Python<'_>, sizes: &Bound<'_, PyAny>, budget: f64, max_epochs: f64) -> PyResult<Self> {
+    fn unimax(
+        py: Python<'_>,
+        sizes: &Bound<'_, PyAny>,
+        budget: f64,
+        max_epochs: f64,
+    ) -> PyResult<Self> {
         let n = f64_vec(py, sizes, "sizes")?;
         let inner = Mixture::unimax(&n, budget, max_epochs).py()?;
         Self::with_recipe(py, inner, "unimax", (n, budget, max_epochs))
@@ -184,8 +202,15 @@ impl TaskMixture {
 
     /// Normalised task probabilities at training progress `progress` in [0, 1].
     #[pyo3(signature = (progress=0.0))]
-    fn probabilities<'py>(&self, py: Python<'py>, progress: f64) -> PyResult<Bound<'py, PyArray1<f64>>> {
-        Ok(PyArray1::from_vec(py, self.inner.probabilities(progress).py()?))
+    fn probabilities<'py>(
+        &self,
+        py: Python<'py>,
+        progress: f64,
+    ) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        Ok(PyArray1::from_vec(
+            py,
+            self.inner.probabilities(progress).py()?,
+        ))
     }
 
     #[getter]
@@ -228,9 +253,14 @@ impl TaskMixture {
         )
     }
 
-    fn __reduce__<'py>(slf: &Bound<'py, Self>) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyTuple>)> {
+    fn __reduce__<'py>(
+        slf: &Bound<'py, Self>,
+    ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyTuple>)> {
         let (name, args) = &slf.get().recipe;
-        Ok((slf.get_type().getattr(name.as_str())?, args.bind(slf.py()).clone()))
+        Ok((
+            slf.get_type().getattr(name.as_str())?,
+            args.bind(slf.py()).clone(),
+        ))
     }
 }
 
@@ -318,7 +348,9 @@ impl IndexSampler {
             (0..4).map(|_| PyArray1::zeros(py, count, false)).collect();
         {
             let mut views: Vec<_> = arrays.iter().map(|a| a.readwrite()).collect();
-            let mut slices = views.iter_mut().map(|v| v.as_slice_mut().expect("fresh arrays are contiguous"));
+            let mut slices = views
+                .iter_mut()
+                .map(|v| v.as_slice_mut().expect("fresh arrays are contiguous"));
             let (t, e, f, i) = (
                 slices.next().unwrap(),
                 slices.next().unwrap(),
@@ -349,7 +381,12 @@ impl IndexSampler {
     }
 
     /// Task indices only (int64) of samples `start .. start + count`: the cheap part of `sample`.
-    fn sample_tasks<'py>(&self, py: Python<'py>, start: i64, count: i64) -> PyResult<Bound<'py, PyArray1<i64>>> {
+    fn sample_tasks<'py>(
+        &self,
+        py: Python<'py>,
+        start: i64,
+        count: i64,
+    ) -> PyResult<Bound<'py, PyArray1<i64>>> {
         let start = non_negative(start, "start")?;
         let count = non_negative(count, "count")? as usize;
         let arr = PyArray1::zeros(py, count, false);
@@ -362,11 +399,19 @@ impl IndexSampler {
     }
 
     /// Per-task draw counts (int64) over samples `start .. end`.
-    fn task_counts<'py>(&self, py: Python<'py>, start: i64, end: i64) -> PyResult<Bound<'py, PyArray1<i64>>> {
+    fn task_counts<'py>(
+        &self,
+        py: Python<'py>,
+        start: i64,
+        end: i64,
+    ) -> PyResult<Bound<'py, PyArray1<i64>>> {
         let start = non_negative(start, "start")?;
         let end = non_negative(end, "end")?.max(start);
         let counts = py.detach(|| self.inner.count_tasks(start, end)).py()?;
-        Ok(PyArray1::from_vec(py, counts.into_iter().map(|c| c as i64).collect()))
+        Ok(PyArray1::from_vec(
+            py,
+            counts.into_iter().map(|c| c as i64).collect(),
+        ))
     }
 
     /// Per-task cursors at `position` (draws of each task before it), for checkpoints.
@@ -377,7 +422,12 @@ impl IndexSampler {
 
     /// Installs cursors saved by `cursors(position)` so resuming needs no replay. They are checked
     /// (one per task, summing to `position`); the fingerprint guards the rest.
-    fn set_cursors(&self, py: Python<'_>, position: i64, cursors: &Bound<'_, PyAny>) -> PyResult<()> {
+    fn set_cursors(
+        &self,
+        py: Python<'_>,
+        position: i64,
+        cursors: &Bound<'_, PyAny>,
+    ) -> PyResult<()> {
         let position = non_negative(position, "position")?;
         let values = i64_vec(py, cursors, "cursors")?
             .into_iter()
@@ -387,14 +437,20 @@ impl IndexSampler {
     }
 
     /// Task probabilities used for sample `g`.
-    fn probabilities_at<'py>(&self, py: Python<'py>, g: i64) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    fn probabilities_at<'py>(
+        &self,
+        py: Python<'py>,
+        g: i64,
+    ) -> PyResult<Bound<'py, PyArray1<f64>>> {
         let g = non_negative(g, "g")?;
         Ok(PyArray1::from_vec(py, self.inner.probabilities_at(g).py()?))
     }
 
     /// Training progress at which segment `segment`'s probabilities are evaluated.
     fn segment_progress(&self, segment: i64) -> PyResult<f64> {
-        Ok(self.inner.segment_progress(non_negative(segment, "segment")?))
+        Ok(self
+            .inner
+            .segment_progress(non_negative(segment, "segment")?))
     }
 
     #[getter]
@@ -440,20 +496,39 @@ impl IndexSampler {
     /// Frames per task (int64).
     #[getter]
     fn task_frames<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<i64>> {
-        PyArray1::from_vec(py, self.inner.table().task_frames().iter().map(|&x| x as i64).collect())
+        PyArray1::from_vec(
+            py,
+            self.inner
+                .table()
+                .task_frames()
+                .iter()
+                .map(|&x| x as i64)
+                .collect(),
+        )
     }
 
     /// Episode lengths (int64).
     #[getter]
     fn episode_lengths<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<i64>> {
         let starts = self.inner.table().episode_starts();
-        PyArray1::from_vec(py, starts.windows(2).map(|w| (w[1] - w[0]) as i64).collect())
+        PyArray1::from_vec(
+            py,
+            starts.windows(2).map(|w| (w[1] - w[0]) as i64).collect(),
+        )
     }
 
     /// Episode task ids (int64).
     #[getter]
     fn episode_tasks<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<i64>> {
-        PyArray1::from_vec(py, self.inner.table().episode_tasks().iter().map(|&x| x as i64).collect())
+        PyArray1::from_vec(
+            py,
+            self.inner
+                .table()
+                .episode_tasks()
+                .iter()
+                .map(|&x| x as i64)
+                .collect(),
+        )
     }
 
     /// A hex digest of everything the stream depends on (checked on resume).
@@ -480,7 +555,9 @@ impl IndexSampler {
         )
     }
 
-    fn __reduce__<'py>(slf: &Bound<'py, Self>) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyTuple>)> {
+    fn __reduce__<'py>(
+        slf: &Bound<'py, Self>,
+    ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyTuple>)> {
         let py = slf.py();
         let me = slf.get();
         let cfg = me.inner.config();
@@ -501,7 +578,12 @@ impl IndexSampler {
 
 /// `(start, count)` of rank `rank`'s contiguous part of global batch `step` (DESIGN.md).
 #[pyfunction]
-pub fn rank_slice(step: i64, global_batch_size: i64, world_size: i64, rank: i64) -> PyResult<(u64, u64)> {
+pub fn rank_slice(
+    step: i64,
+    global_batch_size: i64,
+    world_size: i64,
+    rank: i64,
+) -> PyResult<(u64, u64)> {
     partition::rank_slice(
         non_negative(step, "step")?,
         non_negative(global_batch_size, "global_batch_size")?,
