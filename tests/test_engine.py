@@ -193,8 +193,8 @@ def test_value_stability():
     assert got_r["index"].tolist() == PINNED_WITH
 
 
-PINNED_WITHOUT = [2142, 2712, 1942, 1429, 1160, 2077, 1112, 2466]
-PINNED_WITH = [1816, 111, 815, 1280, 2750, 1066, 103, 1357]
+PINNED_WITHOUT = [2060, 466, 2977, 3046, 919, 2987, 1659, 194]
+PINNED_WITH = [2808, 1736, 39, 3030, 1356, 16, 1322, 1129]
 
 
 def test_cursors_resume_and_validation():

@@ -2,25 +2,36 @@
 //!
 //! Per task, its episodes (in episode order) with cumulative frame counts, plus a guide table of
 //! power-of-two buckets (about one episode per bucket) that narrows the search to a handful of
-//! entries. About 28 bytes per episode in all, independent of the number of frames.
+//! entries. At most 28 bytes per episode in all, independent of the number of frames.
 
 use crate::error::{Result, SampleError};
 
+/// One episode as seen from its task: where it starts within the task and globally.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(C)]
+pub struct Entry {
+    /// Frames of the task before this episode.
+    pub task_offset: u64,
+    /// Global index of the episode's first frame.
+    pub global_start: u64,
+    pub episode: u32,
+    pub length: u32,
+}
+
 #[derive(Clone, Debug)]
 pub struct EpisodeTable {
-    /// Global index of each episode's first frame; one extra entry holds the total.
-    episode_starts: Vec<u64>,
-    episode_tasks: Vec<u32>,
+    num_episodes: usize,
+    num_frames: u64,
     num_tasks: usize,
     task_frames: Vec<u64>,
     task_episode_counts: Vec<u64>,
-    /// Range of task t in `task_episodes` / `task_cumulative`.
+    /// Range of task t in `entries`.
     task_offsets: Vec<usize>,
-    task_episodes: Vec<u32>,
-    /// Frames of the task before this entry.
-    task_cumulative: Vec<u64>,
+    /// Episodes grouped by task, in episode order within a task.
+    entries: Vec<Entry>,
     guide_offsets: Vec<usize>,
     guide_shift: Vec<u32>,
+    /// Per task and bucket of 2^shift frames: the entry holding the bucket's first frame.
     guide: Vec<u32>,
 }
 
@@ -52,15 +63,13 @@ impl EpisodeTable {
             None if max_task >= 0 => max_task as usize + 1,
             None => 0,
         };
-        let mut episode_starts = Vec::with_capacity(lengths.len() + 1);
-        let mut episode_tasks = Vec::with_capacity(lengths.len());
         let mut task_frames = vec![0u64; num_tasks];
         let mut task_episode_counts = vec![0u64; num_tasks];
         let mut total: u64 = 0;
         for (e, (&len, &task)) in lengths.iter().zip(tasks).enumerate() {
-            if len <= 0 {
+            if len <= 0 || len > u32::MAX as i64 {
                 return Err(SampleError::InvalidEpisodeTable(format!(
-                    "episode_lengths[{e}] = {len}; every episode needs at least one frame"
+                    "episode_lengths[{e}] = {len}; every episode needs 1 to 2^32 - 1 frames"
                 )));
             }
             if task < 0 || task as usize >= num_tasks {
@@ -68,15 +77,12 @@ impl EpisodeTable {
                     "episode_tasks[{e}] = {task} is not a task id in [0, {num_tasks})"
                 )));
             }
-            episode_starts.push(total);
-            episode_tasks.push(task as u32);
             total = total.checked_add(len as u64).ok_or_else(|| {
                 SampleError::InvalidEpisodeTable("total frame count overflows 64 bits".into())
             })?;
             task_frames[task as usize] += len as u64;
             task_episode_counts[task as usize] += 1;
         }
-        episode_starts.push(total);
 
         let mut task_offsets = Vec::with_capacity(num_tasks + 1);
         let mut acc = 0usize;
@@ -86,14 +92,25 @@ impl EpisodeTable {
         }
         task_offsets.push(acc);
         let mut fill = task_offsets.clone();
-        let mut task_episodes = vec![0u32; lengths.len()];
-        let mut task_cumulative = vec![0u64; lengths.len()];
+        let blank = Entry {
+            task_offset: 0,
+            global_start: 0,
+            episode: 0,
+            length: 0,
+        };
+        let mut entries = vec![blank; lengths.len()];
         let mut running = vec![0u64; num_tasks];
-        for (e, &task) in episode_tasks.iter().enumerate() {
+        let mut global = 0u64;
+        for (e, (&len, &task)) in lengths.iter().zip(tasks).enumerate() {
             let t = task as usize;
-            task_episodes[fill[t]] = e as u32;
-            task_cumulative[fill[t]] = running[t];
-            running[t] += lengths[e] as u64;
+            entries[fill[t]] = Entry {
+                task_offset: running[t],
+                global_start: global,
+                episode: e as u32,
+                length: len as u32,
+            };
+            running[t] += len as u64;
+            global += len as u64;
             fill[t] += 1;
         }
 
@@ -112,28 +129,27 @@ impl EpisodeTable {
             let shift = 64 - (mean - 1).leading_zeros();
             guide_shift.push(shift);
             let buckets = ((task_frames[t] - 1) >> shift) + 1;
-            let entries = &task_cumulative[task_offsets[t]..task_offsets[t + 1]];
+            let task_entries = &entries[task_offsets[t]..task_offsets[t + 1]];
             let mut j = 0usize;
             for b in 0..buckets {
                 let first_frame = b << shift;
-                while j + 1 < entries.len() && entries[j + 1] <= first_frame {
+                while j + 1 < task_entries.len() && task_entries[j + 1].task_offset <= first_frame {
                     j += 1;
                 }
                 guide.push(j as u32);
             }
-            guide.push((entries.len() - 1) as u32);
+            guide.push((task_entries.len() - 1) as u32);
         }
         guide_offsets.push(guide.len());
 
         Ok(Self {
-            episode_starts,
-            episode_tasks,
+            num_episodes: lengths.len(),
+            num_frames: total,
             num_tasks,
             task_frames,
             task_episode_counts,
             task_offsets,
-            task_episodes,
-            task_cumulative,
+            entries,
             guide_offsets,
             guide_shift,
             guide,
@@ -141,7 +157,7 @@ impl EpisodeTable {
     }
 
     pub fn num_episodes(&self) -> usize {
-        self.episode_tasks.len()
+        self.num_episodes
     }
 
     pub fn num_tasks(&self) -> usize {
@@ -149,7 +165,7 @@ impl EpisodeTable {
     }
 
     pub fn num_frames(&self) -> u64 {
-        *self.episode_starts.last().unwrap_or(&0)
+        self.num_frames
     }
 
     pub fn task_frames(&self) -> &[u64] {
@@ -160,46 +176,67 @@ impl EpisodeTable {
         &self.task_episode_counts
     }
 
-    pub fn episode_tasks(&self) -> &[u32] {
-        &self.episode_tasks
+    /// Episode lengths in episode order (rebuilt: the table is stored grouped by task).
+    pub fn episode_lengths(&self) -> Vec<i64> {
+        let mut out = vec![0i64; self.num_episodes];
+        for e in &self.entries {
+            out[e.episode as usize] = e.length as i64;
+        }
+        out
     }
 
-    pub fn episode_starts(&self) -> &[u64] {
-        &self.episode_starts
+    /// Task of each episode, in episode order.
+    pub fn episode_tasks(&self) -> Vec<i64> {
+        let mut out = vec![0i64; self.num_episodes];
+        for t in 0..self.num_tasks {
+            for e in &self.entries[self.task_offsets[t]..self.task_offsets[t + 1]] {
+                out[e.episode as usize] = t as i64;
+            }
+        }
+        out
     }
 
-    pub fn episode_length(&self, episode: usize) -> u64 {
-        self.episode_starts[episode + 1] - self.episode_starts[episode]
+    /// Where the lookup of frame `k` of `task` will read, so callers can prefetch it.
+    #[inline(always)]
+    pub fn guide_slot(&self, task: usize, k: u64) -> usize {
+        self.guide_offsets[task] + (k >> self.guide_shift[task]) as usize
+    }
+
+    #[inline(always)]
+    pub fn guide_ptr(&self, slot: usize) -> *const u32 {
+        self.guide[slot..].as_ptr()
+    }
+
+    /// Frame `k` (< task_frames[task]) of `task`, given its guide slot -> the entry and the frame
+    /// within the episode.
+    #[inline(always)]
+    pub fn locate_from(&self, task: usize, k: u64, slot: usize) -> (&Entry, u64) {
+        let base = self.task_offsets[task];
+        let lo = self.guide[slot] as usize;
+        let hi = self.guide[slot + 1] as usize;
+        let window = &self.entries[base + lo..=base + hi];
+        // Last entry in the window whose first frame is <= k.
+        let j = window.partition_point(|e| e.task_offset <= k) - 1;
+        let entry = &window[j];
+        (entry, k - entry.task_offset)
+    }
+
+    #[inline(always)]
+    pub fn entry_ptr(&self, task: usize, slot: usize) -> *const Entry {
+        let lo = self.guide[slot] as usize;
+        self.entries[self.task_offsets[task] + lo..].as_ptr()
     }
 
     /// Frame `k` (< task_frames[task]) of `task` -> (episode, frame within the episode).
     #[inline]
     pub fn locate(&self, task: usize, k: u64) -> (u32, u64) {
-        let base = self.task_offsets[task];
-        let entries = &self.task_cumulative[base..self.task_offsets[task + 1]];
-        let guide = &self.guide[self.guide_offsets[task]..self.guide_offsets[task + 1]];
-        let b = (k >> self.guide_shift[task]) as usize;
-        let lo = guide[b] as usize;
-        let hi = guide[b + 1] as usize;
-        // Last entry in lo..=hi whose first frame is <= k.
-        let j = lo + entries[lo..=hi].partition_point(|&c| c <= k) - 1;
-        (self.task_episodes[base + j], k - entries[j])
-    }
-
-    /// Global frame id -> episode (binary search over episode starts).
-    pub fn episode_of(&self, index: u64) -> Option<usize> {
-        if index >= self.num_frames() {
-            return None;
-        }
-        Some(self.episode_starts.partition_point(|&s| s <= index) - 1)
+        let (entry, frame) = self.locate_from(task, k, self.guide_slot(task, k));
+        (entry.episode, frame)
     }
 
     /// Bytes held by the index structures.
     pub fn memory_bytes(&self) -> usize {
-        self.episode_starts.len() * 8
-            + self.episode_tasks.len() * 4
-            + self.task_episodes.len() * 4
-            + self.task_cumulative.len() * 8
+        self.entries.len() * std::mem::size_of::<Entry>()
             + self.guide.len() * 4
             + (self.task_offsets.len() + self.guide_offsets.len()) * 8
             + self.num_tasks * 20
@@ -230,10 +267,8 @@ mod tests {
                 .collect();
             assert_eq!(got, expected);
         }
-        assert_eq!(t.episode_of(0), Some(0));
-        assert_eq!(t.episode_of(3), Some(1));
-        assert_eq!(t.episode_of(23), Some(7));
-        assert_eq!(t.episode_of(24), None);
+        assert_eq!(t.episode_lengths(), lengths.to_vec());
+        assert_eq!(t.episode_tasks(), tasks.to_vec());
     }
 
     #[test]

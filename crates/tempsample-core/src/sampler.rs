@@ -46,6 +46,8 @@ pub struct IndexSampler {
     table: EpisodeTable,
     mixture: Mixture,
     rng: CounterRng,
+    task_base: u64,
+    frame_base: u64,
     config: SamplerConfig,
     segment_size: u64,
     static_table: Option<Arc<AliasTable>>,
@@ -101,6 +103,8 @@ impl IndexSampler {
         let fingerprint = fingerprint(&table, &mixture, &config, segment_size);
         Ok(Self {
             rng: CounterRng::new(config.seed),
+            task_base: CounterRng::new(config.seed).base(stream::TASK),
+            frame_base: CounterRng::new(config.seed).base(stream::FRAME),
             table,
             mixture,
             config,
@@ -183,9 +187,13 @@ impl IndexSampler {
     }
 
     #[inline(always)]
-    fn draw_task(&self, table: &AliasTable, g: u64) -> (usize, u64) {
-        let [a, b] = self.rng.block(stream::SAMPLE, g);
-        (table.draw(a) as usize, b)
+    fn draw_task(&self, table: &AliasTable, g: u64) -> usize {
+        table.draw(CounterRng::at(self.task_base, g)) as usize
+    }
+
+    #[inline(always)]
+    fn frame_bits(&self, g: u64) -> u64 {
+        CounterRng::at(self.frame_base, g)
     }
 
     /// Task indices of samples `start..start+count` (no frame work).
@@ -194,14 +202,37 @@ impl IndexSampler {
         let tables = self.tables_for_range(start, end)?;
         let shared = SharedSlice::new(out);
         for_each_range(shared.len(), PARALLEL_THRESHOLD, |range| {
-            for i in range {
-                let g = start + i as u64;
-                let table = &tables[((g / self.segment_size) - start / self.segment_size) as usize];
+            self.walk_segments(start, range, &tables, |i, g, table| {
                 // SAFETY: each index i belongs to exactly one range.
-                unsafe { shared.write(i, self.draw_task(table, g).0 as i64) };
-            }
+                unsafe { shared.write(i, self.draw_task(table, g) as i64) };
+            });
         });
         Ok(())
+    }
+
+    /// Calls `f(i, g, table)` for output positions `range` (g = start + i) without a division
+    /// per sample: the table changes only at segment boundaries.
+    #[inline(always)]
+    fn walk_segments(
+        &self,
+        start: u64,
+        range: std::ops::Range<usize>,
+        tables: &[Arc<AliasTable>],
+        mut f: impl FnMut(usize, u64, &AliasTable),
+    ) {
+        let first_segment = start / self.segment_size;
+        let mut i = range.start;
+        while i < range.end {
+            let g = start + i as u64;
+            let segment = g / self.segment_size;
+            let stop_g = (segment + 1) * self.segment_size;
+            let stop = range.end.min((stop_g - start) as usize);
+            let table = &tables[(segment - first_segment) as usize];
+            for j in i..stop {
+                f(j, start + j as u64, table);
+            }
+            i = stop;
+        }
     }
 
     fn tables_for_range(&self, start: u64, end: u64) -> Result<Vec<Arc<AliasTable>>> {
@@ -229,7 +260,7 @@ impl IndexSampler {
                 let stop = ((segment + 1) * self.segment_size).min(hi);
                 let table = &tables[(segment - start / self.segment_size) as usize];
                 for x in g..stop {
-                    local[self.draw_task(table, x).0] += 1;
+                    local[self.draw_task(table, x)] += 1;
                 }
                 g = stop;
             }
@@ -310,61 +341,103 @@ impl IndexSampler {
             ));
         }
         let end = checked_end(start, count)?;
-        let tasks = SharedSlice::new(out.task_index);
-        let episodes = SharedSlice::new(out.episode_index);
-        let frames = SharedSlice::new(out.frame_index);
-        let index = SharedSlice::new(out.index);
-        let write = |i: usize, task: usize, k: u64| {
-            let (episode, frame) = self.table.locate(task, k);
-            // SAFETY: each index i is written by exactly one caller (disjoint ranges below).
-            unsafe {
-                tasks.write(i, task as i64);
-                episodes.write(i, episode as i64);
-                frames.write(i, frame as i64);
-                index.write(
-                    i,
-                    (self.table.episode_starts()[episode as usize] + frame) as i64,
-                );
-            }
+        let outs = Outputs {
+            task: SharedSlice::new(out.task_index),
+            episode: SharedSlice::new(out.episode_index),
+            frame: SharedSlice::new(out.frame_index),
+            index: SharedSlice::new(out.index),
         };
         if self.config.replacement {
             let tables = self.tables_for_range(start, end)?;
+            let task_frames = self.table.task_frames();
             for_each_range(count, PARALLEL_THRESHOLD, |range| {
-                for i in range {
-                    let g = start + i as u64;
-                    let table =
-                        &tables[((g / self.segment_size) - start / self.segment_size) as usize];
-                    let (task, bits) = self.draw_task(table, g);
-                    write(i, task, below(bits, self.table.task_frames()[task]));
-                }
+                let mut block = Block::default();
+                self.walk_segments(start, range, &tables, |i, g, table| {
+                    let task = self.draw_task(table, g);
+                    block.push(i, task, below(self.frame_bits(g), task_frames[task]));
+                    if block.full() {
+                        self.resolve(&mut block, &outs);
+                    }
+                });
+                self.resolve(&mut block, &outs);
             });
             return Ok(());
         }
-        // Without replacement: a sequential pass assigns each sample its task and cursor value,
-        // then the permutation and episode lookups run in parallel.
-        let mut cursors = self.cursors_at(start)?;
-        let mut draws: Vec<(u32, u64)> = Vec::with_capacity(count);
+        // Without replacement: a sequential pass gives each sample its task and its position in
+        // the task's current permutation; permutations and lookups then run in parallel.
+        let cursors = self.cursors_at(start)?;
+        let task_frames = self.table.task_frames();
+        let tasks = self.table.num_tasks();
+        let mut epoch: Vec<u64> = (0..tasks)
+            .map(|t| cursors[t] / task_frames[t].max(1))
+            .collect();
+        let mut pos: Vec<u64> = (0..tasks)
+            .map(|t| cursors[t] % task_frames[t].max(1))
+            .collect();
+        let mut slot_of = vec![u32::MAX; tasks];
+        let mut perms: Vec<FeistelPermutation> = Vec::new();
+        let mut draws: Vec<(u32, u32, u64)> = Vec::with_capacity(count);
+        let mut end_cursors = cursors.clone();
         self.for_segments(start, end, |lo, hi, table| {
             for g in lo..hi {
-                let task = self.draw_task(table, g).0;
-                draws.push((task as u32, cursors[task]));
-                cursors[task] += 1;
+                let t = self.draw_task(table, g);
+                if slot_of[t] == u32::MAX {
+                    let key = self.rng.block(stream::PERMUTATION + t as u64, epoch[t]);
+                    perms.push(FeistelPermutation::new(task_frames[t], key));
+                    slot_of[t] = (perms.len() - 1) as u32;
+                }
+                draws.push((t as u32, slot_of[t], pos[t]));
+                end_cursors[t] += 1;
+                pos[t] += 1;
+                if pos[t] == task_frames[t] {
+                    pos[t] = 0;
+                    epoch[t] += 1;
+                    slot_of[t] = u32::MAX;
+                }
             }
         })?;
-        self.remember(end, &cursors);
-        let task_frames = self.table.task_frames();
+        self.remember(end, &end_cursors);
         for_each_range(count, PARALLEL_THRESHOLD, |range| {
+            let mut block = Block::default();
             for i in range {
-                let (task, c) = draws[i];
-                let task = task as usize;
-                let n = task_frames[task];
-                let epoch = c / n;
-                let key = self.rng.block(stream::PERMUTATION + task as u64, epoch);
-                let k = FeistelPermutation::new(n, key).apply(c % n);
-                write(i, task, k);
+                let (task, slot, p) = draws[i];
+                block.push(i, task as usize, perms[slot as usize].apply(p));
+                if block.full() {
+                    self.resolve(&mut block, &outs);
+                }
             }
+            self.resolve(&mut block, &outs);
         });
         Ok(())
+    }
+
+    /// Maps a block of (task, frame-of-task) to outputs. Three passes over the block so the
+    /// cache misses of different samples overlap: prefetch guide slots, then entries, then read.
+    #[inline(always)]
+    #[allow(clippy::needless_range_loop)] // four parallel arrays indexed by j
+    fn resolve(&self, block: &mut Block, outs: &Outputs<'_>) {
+        let n = block.len;
+        let mut slots = [0usize; BLOCK];
+        for j in 0..n {
+            slots[j] = self.table.guide_slot(block.task[j] as usize, block.k[j]);
+            prefetch(self.table.guide_ptr(slots[j]));
+        }
+        for j in 0..n {
+            prefetch(self.table.entry_ptr(block.task[j] as usize, slots[j]));
+        }
+        for j in 0..n {
+            let task = block.task[j] as usize;
+            let (entry, frame) = self.table.locate_from(task, block.k[j], slots[j]);
+            let i = block.out[j];
+            // SAFETY: output position i is owned by exactly one range of the caller.
+            unsafe {
+                outs.task.write(i, task as i64);
+                outs.episode.write(i, entry.episode as i64);
+                outs.frame.write(i, frame as i64);
+                outs.index.write(i, (entry.global_start + frame) as i64);
+            }
+        }
+        block.len = 0;
     }
 
     /// Index memory in bytes (episode table + cached alias tables).
@@ -378,6 +451,60 @@ impl IndexSampler {
             + cached
             + self.static_table.as_ref().map_or(0, |t| t.memory_bytes())
     }
+}
+
+const BLOCK: usize = 32;
+
+/// Up to BLOCK pending lookups.
+struct Block {
+    len: usize,
+    out: [usize; BLOCK],
+    task: [u32; BLOCK],
+    k: [u64; BLOCK],
+}
+
+impl Default for Block {
+    fn default() -> Self {
+        Self {
+            len: 0,
+            out: [0; BLOCK],
+            task: [0; BLOCK],
+            k: [0; BLOCK],
+        }
+    }
+}
+
+impl Block {
+    #[inline(always)]
+    fn push(&mut self, out: usize, task: usize, k: u64) {
+        self.out[self.len] = out;
+        self.task[self.len] = task as u32;
+        self.k[self.len] = k;
+        self.len += 1;
+    }
+
+    #[inline(always)]
+    fn full(&self) -> bool {
+        self.len == BLOCK
+    }
+}
+
+struct Outputs<'a> {
+    task: SharedSlice<'a, i64>,
+    episode: SharedSlice<'a, i64>,
+    frame: SharedSlice<'a, i64>,
+    index: SharedSlice<'a, i64>,
+}
+
+#[inline(always)]
+fn prefetch<T>(ptr: *const T) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: a prefetch is only a hint; it never faults, whatever the address.
+    unsafe {
+        core::arch::x86_64::_mm_prefetch(ptr as *const i8, core::arch::x86_64::_MM_HINT_T0)
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = ptr;
 }
 
 fn checked_end(start: u64, count: usize) -> Result<u64> {
@@ -396,7 +523,7 @@ fn fingerprint(
 ) -> String {
     let mut h = Xxh3::new();
     h.update(b"tempsample-sampler/1");
-    for w in table.episode_starts() {
+    for w in table.episode_lengths() {
         h.update(&w.to_le_bytes());
     }
     for t in table.episode_tasks() {

@@ -151,12 +151,17 @@ fn without_replacement_covers_each_task_once_per_epoch() {
     let m = Mixture::uniform(&[3000.0, 50.0, 50.0]).unwrap();
     let s = sampler(m, 100_000, false, 5);
     let d = draw(&s, 0, 30_000);
-    let starts = s.table().episode_starts().to_vec();
+    let lengths = s.table().episode_lengths();
+    let mut starts = vec![0i64];
+    for l in &lengths {
+        starts.push(starts.last().unwrap() + l);
+    }
+    let episode_tasks = s.table().episode_tasks();
     let mut per_task: Vec<Vec<i64>> = vec![vec![]; 3];
     for i in 0..d.task.len() {
         let (t, e, f, idx) = (d.task[i], d.episode[i], d.frame[i], d.index[i]);
-        assert_eq!(starts[e as usize] as i64 + f, idx);
-        assert_eq!(s.table().episode_tasks()[e as usize] as i64, t);
+        assert_eq!(starts[e as usize] + f, idx);
+        assert_eq!(episode_tasks[e as usize], t);
         per_task[t as usize].push(idx);
     }
     for (t, seq) in per_task.iter().enumerate() {
@@ -221,12 +226,12 @@ fn value_stability() {
     let with = draw(&sampler(m, 1000, true, 0), 0, 8).index;
     assert_eq!(
         without,
-        vec![2142, 2712, 1942, 1429, 1160, 2077, 1112, 2466],
+        vec![2060, 466, 2977, 3046, 919, 2987, 1659, 194],
         "without"
     );
     assert_eq!(
         with,
-        vec![1816, 111, 815, 1280, 2750, 1066, 103, 1357],
+        vec![2808, 1736, 39, 3030, 1356, 16, 1322, 1129],
         "with"
     );
 }

@@ -510,25 +510,13 @@ impl IndexSampler {
     /// Episode lengths (int64).
     #[getter]
     fn episode_lengths<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<i64>> {
-        let starts = self.inner.table().episode_starts();
-        PyArray1::from_vec(
-            py,
-            starts.windows(2).map(|w| (w[1] - w[0]) as i64).collect(),
-        )
+        PyArray1::from_vec(py, self.inner.table().episode_lengths())
     }
 
     /// Episode task ids (int64).
     #[getter]
     fn episode_tasks<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<i64>> {
-        PyArray1::from_vec(
-            py,
-            self.inner
-                .table()
-                .episode_tasks()
-                .iter()
-                .map(|&x| x as i64)
-                .collect(),
-        )
+        PyArray1::from_vec(py, self.inner.table().episode_tasks())
     }
 
     /// A hex digest of everything the stream depends on (checked on resume).
