@@ -37,16 +37,17 @@ HOME_TCP = np.array([0.42, 0.0, 0.22])
 TOP_DOWN = np.diag([1.0, -1.0, -1.0])
 
 # The asset's joint servos are heavily damped (damping / kp ~ 0.1 s), so within one 50 ms control
-# step an arm reaches only ~30% of a step change of its targets. Scaling the IK step by this gain makes
-# a constant action move the TCP by about `delta` per control step once moving (the arm still lags
-# ~0.1 s behind, which the TCP velocity in the observation exposes).
+# step an arm reaches only ~30% of a step change of its targets. Scaling the IK step by this gain
+# makes a constant action move the TCP by about `delta` per control step once moving (the arm still
+# lags ~0.1 s behind, which the TCP velocity in the observation exposes).
 _IK_GAIN = 3.0
 _IK_DAMPING = 0.05
-# Pull towards the home posture inside the 1-D null space of the 6-D task, so the elbow does not drift
-# over an episode. Projected with the undamped pseudo-inverse so that it cannot leak into the TCP.
+# Pull towards the home posture inside the 1-D null space of the 6-D task, so the elbow does not
+# drift over an episode. Projected with the undamped pseudo-inverse so that it cannot leak into the
+# TCP.
 _POSTURE_GAIN = 0.2
-# TCP targets are clipped to this box: it keeps the fingertips above the table (the TCP is 1.5 cm above
-# them) and the arm inside its comfortable reach.
+# TCP targets are clipped to this box: it keeps the fingertips above the table (the TCP is 1.5 cm
+# above them) and the arm inside its comfortable reach.
 _WS_LO = np.array([0.22, -0.45, 0.012])
 _WS_HI = np.array([0.78, 0.45, 0.40])
 _FINGER_OPEN = 0.04  # metres per finger
@@ -97,8 +98,8 @@ def _home_qpos() -> np.ndarray:
 def _pose_error(data: mujoco.MjData, site: int, target: np.ndarray) -> np.ndarray:
     """6-vector: position error, and rotation error to TOP_DOWN as a small-angle axis.
 
-    The rotation part is 0.5 * sum_i R[:, i] x TOP_DOWN[:, i], expanded for TOP_DOWN = diag(1, -1, -1)
-    (np.cross costs more than the rest of the IK step).
+    The rotation part is 0.5 * sum_i R[:, i] x TOP_DOWN[:, i], expanded for
+    TOP_DOWN = diag(1, -1, -1) (np.cross costs more than the rest of the IK step).
     """
     r = data.site_xmat[site]  # row-major 3x3: r[3 * row + col]
     err = np.empty(6)
@@ -138,7 +139,10 @@ class PandaEnv:
     control_hz: int = CONTROL_HZ
 
     def __init__(
-        self, task: "str | int | TaskSpec", seed: Optional[int] = None, horizon: Optional[int] = None
+        self,
+        task: str | int | TaskSpec,
+        seed: Optional[int] = None,
+        horizon: Optional[int] = None,
     ) -> None:
         self.task = get_task(task)
         self.task_index = self.task.index
@@ -155,7 +159,10 @@ class PandaEnv:
         self._arm_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in ARM_JOINTS])
         self._arm_dof = np.array([m.jnt_dofadr[m.joint(j).id] for j in ARM_JOINTS])
         self._finger_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in FINGER_JOINTS])
-        if not (np.array_equal(self._arm_qpos, np.arange(7)) and np.array_equal(self._arm_dof, np.arange(7))):
+        if not (
+            np.array_equal(self._arm_qpos, np.arange(7))
+            and np.array_equal(self._arm_dof, np.arange(7))
+        ):
             raise RuntimeError("scene layout changed: the arm joints must come first")
         self._arm_lo = m.jnt_range[:7, 0].copy()
         self._arm_hi = m.jnt_range[:7, 1].copy()
@@ -172,8 +179,12 @@ class PandaEnv:
         self._button_site = m.site("button_top").id
         self._handle_site = m.site("drawer_handle").id
         self._cube_geom = m.geom("cube_geom").id
-        gripper_bodies = {m.body(n).id for n in ("panda0_link7", "panda0_leftfinger", "panda0_rightfinger")}
-        self._gripper_geoms = np.array([g for g in range(m.ngeom) if m.geom_bodyid[g] in gripper_bodies])
+        gripper_bodies = {
+            m.body(n).id for n in ("panda0_link7", "panda0_leftfinger", "panda0_rightfinger")
+        }
+        self._gripper_geoms = np.array(
+            [g for g in range(m.ngeom) if m.geom_bodyid[g] in gripper_bodies]
+        )
         self._jac = np.zeros((6, m.nv))
         self._eye6 = np.eye(6)
         self._eye7 = np.eye(7)
@@ -246,7 +257,7 @@ class PandaEnv:
         return self._observe().copy()
 
     def step(
-        self, action: "np.ndarray | list[float]"
+        self, action: np.ndarray | list[float]
     ) -> Tuple[np.ndarray, bool, bool, Dict[str, Any]]:
         """Apply one action for one control step (50 ms).
 
@@ -257,7 +268,8 @@ class PandaEnv:
         Returns:
             ``(obs, success, done, info)``: ``success`` is latched (true from the first step the
             detector fires); ``done`` is true on success or when ``t`` reaches the horizon;
-            ``info`` has ``success_now`` (the detector at this step), ``t`` and ``time`` (sim s).
+            ``info`` has ``success_now`` (the detector at this step), ``t``, ``time`` (sim s) and
+            ``action`` (the action as applied, after clipping).
         """
         if not self._reset_called:
             raise InvalidArgumentError("call reset() before step()")
@@ -278,10 +290,16 @@ class PandaEnv:
         mujoco.mj_forward(m, d)
         self._t += 1
         obs = self._observe().copy()
-        now = self._detect()
+        now = self.detect()
         self._success = self._success or now
         done = self._success or self._t >= self.horizon
-        return obs, self._success, done, {"success_now": now, "t": self._t, "time": float(d.time)}
+        info = {
+            "success_now": now,
+            "t": self._t,
+            "time": float(d.time),
+            "action": np.array([*delta, grip], dtype=np.float32),
+        }
+        return obs, self._success, done, info
 
     def observation(self) -> np.ndarray:
         """The current observation (a fresh float32 array of size ``observation_size``)."""
@@ -372,11 +390,13 @@ class PandaEnv:
         with_cube = (pairs == self._cube_geom).any(axis=1)
         if not with_cube.any():
             return False
-        other = np.where(pairs[with_cube, 0] == self._cube_geom, pairs[with_cube, 1], pairs[with_cube, 0])
+        other = np.where(
+            pairs[with_cube, 0] == self._cube_geom, pairs[with_cube, 1], pairs[with_cube, 0]
+        )
         return bool(np.isin(other, self._gripper_geoms).any())
 
-    def _detect(self) -> bool:
-        """The task's success detector at the current state (not latched)."""
+    def detect(self) -> bool:
+        """The task's success detector at the current state (instantaneous, not latched)."""
         name, q = self.task.name, self.data.qpos
         cube = q[self._cube_q : self._cube_q + 3]
         puck = q[self._puck_q : self._puck_q + 3]
@@ -444,7 +464,8 @@ def _sample_initial_state(task: str, rng: np.random.Generator) -> Dict[str, Any]
             start = puck - (goal - puck) / dist * 0.08
             if _segment_distance(cube, start, goal) < 0.07:
                 continue
-            if not (np.all(start >= _OBJ_LO - 0.06) and np.all(start <= _OBJ_HI + 0.06)):
+            # The hand is ~20 cm wide along y: beyond x = 0.56 it would hit the cabinet top.
+            if not (0.30 <= start[0] <= _OBJ_HI[0] and -0.18 <= start[1] <= 0.16):
                 continue
         init.update(cube_xy=cube, puck_xy=puck, goal_xy=goal)
         return init

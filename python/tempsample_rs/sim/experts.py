@@ -1,10 +1,10 @@
 """Scripted experts: closed-loop state machines on the observation vector.
 
-An expert reads only the observation (the fields of ``OBS_LAYOUT``), so a recorded demonstration is
-(observation, action) pairs a behaviour-cloning policy can be trained on directly. Each keeps a small
-phase variable; it re-plans from the current object state every step, and falls back to an earlier
-phase when the state says a step failed (a missed grasp, a dropped cube, a pusher off the puck's line,
-fingers out of the drawer handle).
+An expert reads only the observation (the fields of ``OBS_LAYOUT``), so a recorded demonstration
+is (observation, action) pairs a behaviour-cloning policy can be trained on directly. Each keeps a
+small phase variable; it re-plans from the current object state every step, and falls back to an
+earlier phase when the state says a step failed (a missed grasp, a dropped cube, a pusher off the
+puck's line, fingers out of the drawer handle).
 """
 
 from __future__ import annotations
@@ -188,7 +188,8 @@ class PushExpert(Expert):
             elif tcp[2] < 0.035:
                 self._goto("push")
             return _toward(tcp, target), _CLOSE
-        # push: aim a little past the contact point along the puck-goal line; slow down near the goal
+        # push: aim a little past the contact point along the puck-goal line; slow down near the
+        # goal
         if abs(lateral) > 0.02 or along > -self._CONTACT + 0.012 or tcp[2] > 0.05:
             self._goto("approach")
             return _toward(tcp, tcp + (0, 0, 0.02)), _CLOSE

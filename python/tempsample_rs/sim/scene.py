@@ -3,8 +3,8 @@
 One scene holds every task's objects and fixtures, so that a single multi-task policy sees the same
 observation layout in every task; a task decides which of them matter and where they start.
 
-World frame: the robot base is at the origin, +x points away from the robot, +z up, and the table top
-is the plane z = 0. Lengths are metres.
+World frame: the robot base is at the origin, +x points away from the robot, +z up, and the table
+top is the plane z = 0. Lengths are metres.
 """
 
 from __future__ import annotations
@@ -37,12 +37,12 @@ ARM_JOINTS = tuple(f"robot:panda0_joint{i}" for i in range(1, 8))
 FINGER_JOINTS = ("robot:panda0_finger_joint1", "robot:panda0_finger_joint2")
 
 # Distance from the link7 flange frame to the tool centre point, along its z axis. The lowest finger
-# capsules end ~0.260 m from the flange; the TCP sits ~1.5 cm above the fingertips, between the pads,
-# so that "TCP at the cube centre" is a grasp that holds.
+# capsules end ~0.260 m from the flange; the TCP sits ~1.5 cm above the fingertips, between the
+# pads, so that "TCP at the cube centre" is a grasp that holds.
 _TCP_OFFSET = 0.245
 
-# Links whose collision meshes we keep. The upper arm never touches the table or the objects in these
-# tasks; dropping links 0-6 from collision checking saves most of the mesh-mesh narrow phase.
+# Links whose collision meshes we keep. The upper arm never touches the table or the objects in
+# these tasks; dropping links 0-6 from collision checking saves most of the mesh-mesh narrow phase.
 _COLLIDING_LINKS = {"panda0_link7"}
 
 
@@ -100,18 +100,25 @@ def _robot_chain(assets: str) -> str:
 
 
 def _robot_assets(assets: str) -> str:
-    """assets.xml with an absolute meshdir, so the scene loads from a string in any directory."""
+    """assets.xml with an absolute meshdir (the scene loads from a string in any directory) and
+    cheaper finger contacts."""
     tree = ET.parse(os.path.join(assets, "assets.xml"))
     root = tree.getroot()
     for compiler in root.iter("compiler"):
         compiler.set("meshdir", os.path.join(assets, "meshes"))
+    for default in root.iter("default"):
+        if default.get("class") == "panda_finger":
+            for geom in default.findall("geom"):
+                # condim 6 adds rolling friction rows to every finger contact; torsional friction
+                # (condim 4) is what keeps a pinched cube from spinning, and is ~15% cheaper.
+                geom.set("condim", "4")
     return ET.tostring(root, encoding="unicode")
 
 
 _SCENE = """
 <mujoco model="tempsample_panda_tabletop">
   <include file="franka_assets.xml"/>
-  <option timestep="{timestep}" integrator="implicitfast" cone="elliptic" impratio="5"/>
+  <option timestep="{timestep}" integrator="implicitfast"/>
   <visual>
     <global offwidth="640" offheight="480"/>
     <quality shadowsize="2048"/>
@@ -143,7 +150,7 @@ _SCENE = """
           contype="1" conaffinity="1" friction="0.6 0.005 0.0001"/>
     <geom name="table_visual" type="box" pos="0.35 0 -0.025" size="0.6 0.7 0.025"
           material="table_mat" contype="0" conaffinity="0"/>
-    <camera name="front" pos="1.45 0 0.75" xyaxes="0 1 0 -0.45 0 0.9"/>
+    <camera name="front" pos="1.2 0 0.9" xyaxes="0 1 0 -0.85 0 0.75"/>
     <camera name="top" pos="0.5 0 1.3" xyaxes="0 -1 0 1 0 0"/>
 
     <body name="robot" pos="0 0 0">
@@ -169,7 +176,8 @@ _SCENE = """
 
     <!-- Open-top bin: inner 12 x 12 cm, rim 6.5 cm above the table. -->
     <body name="bin" pos="0.42 0.25 0">
-      <geom name="bin_floor" class="fixture" pos="0 0 0.005" size="0.07 0.07 0.005" material="wood"/>
+      <geom name="bin_floor" class="fixture" pos="0 0 0.005" size="0.07 0.07 0.005"
+            material="wood"/>
       <geom name="bin_wall_px" class="fixture" pos="0.065 0 0.0375" size="0.005 0.07 0.0275"
             material="wood"/>
       <geom name="bin_wall_nx" class="fixture" pos="-0.065 0 0.0375" size="0.005 0.07 0.0275"
@@ -195,7 +203,8 @@ _SCENE = """
 
     <!-- Cabinet open towards -x with one drawer on a slide joint (0 closed .. 0.16 m open). -->
     <body name="cabinet" pos="0.70 -0.28 0">
-      <geom name="cab_bottom" class="fixture" pos="0 0 0.005" size="0.10 0.09 0.005" material="wood"/>
+      <geom name="cab_bottom" class="fixture" pos="0 0 0.005" size="0.10 0.09 0.005"
+            material="wood"/>
       <geom name="cab_top" class="fixture" pos="0 0 0.125" size="0.10 0.09 0.005" material="wood"/>
       <geom name="cab_back" class="fixture" pos="0.095 0 0.065" size="0.005 0.09 0.055"
             material="wood"/>
@@ -220,8 +229,9 @@ _SCENE = """
               mass="0.01" rgba=".2 .2 .2 1"/>
         <geom name="handle_post_r" class="fixture" pos="-0.13 -0.045 0.07" size="0.03 0.006 0.006"
               mass="0.01" rgba=".2 .2 .2 1"/>
-        <geom name="handle_bar" class="fixture" type="capsule" fromto="-0.16 -0.055 0.07 -0.16 0.055 0.07"
-              size="0.008" mass="0.01" rgba=".2 .2 .2 1"/>
+        <geom name="handle_bar" class="fixture" type="capsule"
+              fromto="-0.16 -0.055 0.07 -0.16 0.055 0.07" size="0.008" mass="0.01"
+              rgba=".2 .2 .2 1"/>
         <site name="drawer_handle" pos="-0.16 0 0.07" size="0.004" group="4"/>
       </body>
     </body>

@@ -48,13 +48,15 @@ class TaskSpec:
 
 #: The ordered task list; ``TASKS[i].index == i``.
 TASKS: Tuple[TaskSpec, ...] = (
-    TaskSpec("pick_place_goal", "pick up the red cube and place it on the green marker", 250, True, 0),
-    TaskSpec("pick_place_bin", "pick up the red cube and drop it into the bin", 250, True, 1),
-    TaskSpec("stack_on_puck", "stack the red cube on top of the blue puck", 250, True, 2),
-    TaskSpec("push_puck", "push the blue puck onto the green marker", 250, False, 3),
-    TaskSpec("press_button", "press the yellow button", 150, False, 4),
-    TaskSpec("open_drawer", "open the drawer", 200, False, 5),
-    TaskSpec("close_drawer", "close the drawer", 200, False, 6),
+    TaskSpec(
+        "pick_place_goal", "pick up the red cube and place it on the green marker", 200, True, 0
+    ),
+    TaskSpec("pick_place_bin", "pick up the red cube and drop it into the bin", 200, True, 1),
+    TaskSpec("stack_on_puck", "stack the red cube on top of the blue puck", 200, True, 2),
+    TaskSpec("push_puck", "push the blue puck onto the green marker", 150, False, 3),
+    TaskSpec("press_button", "press the yellow button", 80, False, 4),
+    TaskSpec("open_drawer", "open the drawer", 90, False, 5),
+    TaskSpec("close_drawer", "close the drawer", 90, False, 6),
 )
 
 #: Task names in task-index order.
@@ -62,7 +64,7 @@ TASK_NAMES: Tuple[str, ...] = tuple(t.name for t in TASKS)
 _BY_NAME: Dict[str, TaskSpec] = {t.name: t for t in TASKS}
 
 
-def get_task(task: "str | int | TaskSpec") -> TaskSpec:
+def get_task(task: str | int | TaskSpec) -> TaskSpec:
     """Look a task up by name, index or spec.
 
     Raises:
@@ -84,13 +86,13 @@ def get_task(task: "str | int | TaskSpec") -> TaskSpec:
     )
 
 
-def task_index(task: "str | int | TaskSpec") -> int:
+def task_index(task: str | int | TaskSpec) -> int:
     """The ``task_index`` of a task given by name, index or spec."""
     return get_task(task).index
 
 
-def _layout(fields: "list[tuple[str, int]]") -> "OrderedDict[str, slice]":
-    out: "OrderedDict[str, slice]" = OrderedDict()
+def _layout(fields: list[tuple[str, int]]) -> OrderedDict[str, slice]:
+    out: OrderedDict[str, slice] = OrderedDict()
     start = 0
     for name, width in fields:
         out[name] = slice(start, start + width)
@@ -100,7 +102,7 @@ def _layout(fields: "list[tuple[str, int]]") -> "OrderedDict[str, slice]":
 
 #: Slices of the flat float32 observation vector (``observation.state``), the same in every task.
 #: Positions are world-frame metres; quaternions are (w, x, y, z); joints are radians / metres.
-OBS_LAYOUT: "OrderedDict[str, slice]" = _layout(
+OBS_LAYOUT: OrderedDict[str, slice] = _layout(
     [
         ("joint_pos", 7),  # arm joints 1-7 (rad)
         ("gripper_width", 1),  # sum of the two finger joints (m): 0 closed .. 0.08 open
@@ -124,7 +126,7 @@ OBS_SIZE: int = next(reversed(OBS_LAYOUT.values())).stop
 MAX_DELTA = 0.025
 
 #: Slices of the float32 action vector.
-ACTION_LAYOUT: "OrderedDict[str, slice]" = _layout([("delta_pos", 3), ("gripper", 1)])
+ACTION_LAYOUT: OrderedDict[str, slice] = _layout([("delta_pos", 3), ("gripper", 1)])
 #: Length of the action vector: TCP position delta (3, metres, clipped to +-MAX_DELTA) and
 #: gripper command (1, in [-1, 1]: -1 fully open, +1 closed).
 ACTION_SIZE: int = 4
