@@ -318,6 +318,11 @@ class PandaEnv:
         """The two finger joint positions (2,), metres."""
         return self.data.qpos[self._finger_qpos].copy()
 
+    def finger_velocities(self) -> np.ndarray:
+        """The two finger joint velocities (2,), m/s."""
+        m = self.model
+        return self.data.qvel[[m.jnt_dofadr[m.joint(j).id] for j in FINGER_JOINTS]].copy()
+
     def tcp_pose(self) -> np.ndarray:
         """TCP pose (7,): position (3) and quaternion (w, x, y, z)."""
         quat = np.zeros(4)

@@ -85,6 +85,7 @@ def collect_episode(
         clipped), ``timestamp`` [T] float64 (seconds since the episode start), ``frame_index`` [T]
         int64, ``next.success`` [T] bool (latched success after the step), ``next.done`` [T] bool,
         ``joint_positions`` [T, 7], ``joint_velocities`` [T, 7], ``finger_positions`` [T, 2],
+        ``finger_velocities`` [T, 2],
         ``tcp_pose`` [T, 7] (xyz + wxyz), ``cube_pose`` [T, 7], ``puck_pose`` [T, 7],
         ``button_joint`` [T], ``drawer_joint`` [T] (float64). Scalars: ``success`` (bool),
         ``length`` (T), ``task``, ``task_index``, ``instruction``, ``seed``, ``control_hz``;
@@ -111,6 +112,7 @@ def collect_episode(
             "joint_positions",
             "joint_velocities",
             "finger_positions",
+            "finger_velocities",
             "tcp_pose",
             "cube_pose",
             "puck_pose",
@@ -126,6 +128,7 @@ def collect_episode(
         cols["joint_positions"].append(env.joint_positions())
         cols["joint_velocities"].append(env.joint_velocities())
         cols["finger_positions"].append(env.finger_positions())
+        cols["finger_velocities"].append(env.finger_velocities())
         cols["tcp_pose"].append(env.tcp_pose())
         poses = env.object_poses()
         cols["cube_pose"].append(poses["cube"])
