@@ -190,7 +190,7 @@ class PandaEnv:
         self._eye7 = np.eye(7)
         self._vel6 = np.zeros(6)
         self._obs = np.zeros(OBS_SIZE, dtype=np.float32)
-        self._goal = np.zeros(3)
+        self._goal_static = np.zeros(3)
         self._t = 0
         self._success = False
         self._episode_seed: Optional[int] = None
@@ -469,8 +469,10 @@ def _sample_initial_state(task: str, rng: np.random.Generator) -> Dict[str, Any]
             start = puck - (goal - puck) / dist * 0.08
             if _segment_distance(cube, start, goal) < 0.07:
                 continue
-            # The hand is ~20 cm wide along y: beyond x = 0.56 it would hit the cabinet top.
-            if not (0.30 <= start[0] <= _OBJ_HI[0] and -0.18 <= start[1] <= 0.16):
+            # Where the push starts the fingers go down to the table: beyond x = 0.56 the hand
+            # (~20 cm wide along y) would hit the cabinet top, beyond y = 0.10 the fingers can land
+            # on the bin wall.
+            if not (0.30 <= start[0] <= _OBJ_HI[0] and -0.18 <= start[1] <= 0.10):
                 continue
         init.update(cube_xy=cube, puck_xy=puck, goal_xy=goal)
         return init
