@@ -1,0 +1,427 @@
+//! `manifest.json`: the format name and version, the feature schema, tasks, files and totals.
+
+use std::fmt;
+use std::path::Path;
+
+use serde::de::{self, MapAccess, Visitor};
+use serde::ser::SerializeMap;
+use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+use super::dtype::DType;
+use super::error::{Result, StoreError};
+
+/// Value of the manifest's `format` field.
+pub const FORMAT_NAME: &str = "tempsample-store";
+/// The manifest / table / shard layout version this library writes and reads.
+pub const FORMAT_VERSION: u32 = 1;
+pub const MANIFEST_FILE: &str = "manifest.json";
+pub const EPISODES_FILE: &str = "episodes.bin";
+pub const SHARDS_DIR: &str = "shards";
+pub const LOCK_FILE: &str = ".tempsample-writer.lock";
+
+/// File name (relative to the store root) of shard `i`.
+pub fn shard_file_name(i: usize) -> String {
+    format!("{SHARDS_DIR}/shard-{i:06}.safetensors")
+}
+
+/// One feature: element type and per-frame shape, as in LeRobot's `info.json`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Feature {
+    pub name: String,
+    pub dtype: DType,
+    pub shape: Vec<u64>,
+    /// LeRobot's optional `names` annotation, kept verbatim.
+    pub names: Option<serde_json::Value>,
+}
+
+impl Feature {
+    /// Elements per frame.
+    pub fn elements(&self) -> u64 {
+        self.shape.iter().product()
+    }
+
+    /// Bytes per frame.
+    pub fn row_bytes(&self) -> u64 {
+        self.elements() * self.dtype.size() as u64
+    }
+}
+
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FeatureJson {
+    dtype: String,
+    shape: Vec<serde_json::Value>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    names: Option<serde_json::Value>,
+}
+
+/// The feature schema in declaration order (JSON objects keep their order on disk, and the
+/// Python dict a user declares has one, so we keep it instead of sorting by name).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Schema(pub Vec<Feature>);
+
+impl Schema {
+    /// Parses `{"name": {"dtype": ..., "shape": [...]}, ...}` and validates every entry.
+    pub fn from_json(text: &str) -> Result<Schema> {
+        serde_json::from_str::<Schema>(text).map_err(|e| {
+            let msg = e.to_string();
+            // Our own validation errors travel through serde as custom messages.
+            match msg.split_once("\u{1}") {
+                Some((feature, reason)) => StoreError::InvalidSchema {
+                    feature: feature.to_string(),
+                    reason: reason
+                        .split(" at line ")
+                        .next()
+                        .unwrap_or(reason)
+                        .to_string(),
+                },
+                None => StoreError::InvalidSchema {
+                    feature: "<schema>".into(),
+                    reason: msg,
+                },
+            }
+        })
+    }
+
+    pub fn to_json(&self) -> String {
+        serde_json::to_string(self).expect("schema serialises")
+    }
+
+    pub fn get(&self, name: &str) -> Option<(usize, &Feature)> {
+        self.0.iter().enumerate().find(|(_, f)| f.name == name)
+    }
+
+    pub fn names(&self) -> Vec<String> {
+        self.0.iter().map(|f| f.name.clone()).collect()
+    }
+
+    /// Bytes of one frame over all features.
+    pub fn frame_bytes(&self) -> u64 {
+        self.0.iter().map(Feature::row_bytes).sum()
+    }
+}
+
+fn parse_feature(name: &str, raw: FeatureJson) -> std::result::Result<Feature, String> {
+    let dtype = DType::from_name(&raw.dtype).ok_or_else(|| {
+        format!(
+            "dtype {:?} is not supported; use one of {}",
+            raw.dtype,
+            DType::all_names()
+        )
+    })?;
+    let mut shape = Vec::with_capacity(raw.shape.len());
+    for dim in &raw.shape {
+        match dim.as_u64() {
+            Some(d) if d > 0 => shape.push(d),
+            _ => {
+                return Err(format!(
+                    "shape {:?} must be a list of integers > 0",
+                    raw.shape
+                ))
+            }
+        }
+    }
+    let elements = shape.iter().try_fold(1u64, |acc, &d| acc.checked_mul(d));
+    match elements.and_then(|e| e.checked_mul(dtype.size() as u64)) {
+        Some(bytes) if bytes <= 1 << 40 => {}
+        _ => return Err(format!("shape {shape:?} is too large for one frame")),
+    }
+    if name.is_empty() {
+        return Err("feature names must not be empty".into());
+    }
+    if name.starts_with("__") {
+        return Err("feature names starting with '__' are reserved by safetensors".into());
+    }
+    Ok(Feature {
+        name: name.to_string(),
+        dtype,
+        shape,
+        names: raw.names,
+    })
+}
+
+impl Serialize for Schema {
+    fn serialize<S: Serializer>(&self, serializer: S) -> std::result::Result<S::Ok, S::Error> {
+        let mut map = serializer.serialize_map(Some(self.0.len()))?;
+        for f in &self.0 {
+            let raw = FeatureJson {
+                dtype: f.dtype.name().to_string(),
+                shape: f.shape.iter().map(|&d| d.into()).collect(),
+                names: f.names.clone(),
+            };
+            map.serialize_entry(&f.name, &raw)?;
+        }
+        map.end()
+    }
+}
+
+impl<'de> Deserialize<'de> for Schema {
+    fn deserialize<D: Deserializer<'de>>(deserializer: D) -> std::result::Result<Schema, D::Error> {
+        struct SchemaVisitor;
+        impl<'de> Visitor<'de> for SchemaVisitor {
+            type Value = Schema;
+            fn expecting(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+                f.write_str("an object mapping feature names to {\"dtype\", \"shape\"}")
+            }
+            fn visit_map<A: MapAccess<'de>>(
+                self,
+                mut map: A,
+            ) -> std::result::Result<Schema, A::Error> {
+                let mut out: Vec<Feature> = Vec::new();
+                while let Some(name) = map.next_key::<String>()? {
+                    let raw: FeatureJson = map
+                        .next_value()
+                        .map_err(|e| de::Error::custom(format!("{name}\u{1}{e}")))?;
+                    if out.iter().any(|f| f.name == name) {
+                        return Err(de::Error::custom(format!("{name}\u{1}declared twice")));
+                    }
+                    let feature = parse_feature(&name, raw)
+                        .map_err(|e| de::Error::custom(format!("{name}\u{1}{e}")))?;
+                    out.push(feature);
+                }
+                if out.is_empty() {
+                    return Err(de::Error::custom(
+                        "<schema>\u{1}at least one feature is required",
+                    ));
+                }
+                Ok(Schema(out))
+            }
+        }
+        deserializer.deserialize_map(SchemaVisitor)
+    }
+}
+
+/// A task: its name and optional language instruction.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Task {
+    pub name: String,
+    #[serde(default)]
+    pub instruction: Option<String>,
+}
+
+/// Checksums are hex strings: JSON numbers above 2^53 lose precision in many readers.
+fn ser_hex<S: Serializer>(v: &u64, s: S) -> std::result::Result<S::Ok, S::Error> {
+    s.serialize_str(&format!("{v:016x}"))
+}
+
+fn de_hex<'de, D: Deserializer<'de>>(d: D) -> std::result::Result<u64, D::Error> {
+    let s = String::deserialize(d)?;
+    if s.len() != 16 {
+        return Err(de::Error::custom(format!(
+            "checksum {s:?} is not 16 hex digits"
+        )));
+    }
+    u64::from_str_radix(&s, 16).map_err(|_| de::Error::custom(format!("checksum {s:?} is not hex")))
+}
+
+/// A data file listed in the manifest.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ShardEntry {
+    /// Path relative to the store root.
+    pub file: String,
+    pub num_frames: u64,
+    pub num_bytes: u64,
+    #[serde(serialize_with = "ser_hex", deserialize_with = "de_hex")]
+    pub xxh3_64: u64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EpisodeTableEntry {
+    pub file: String,
+    pub num_episodes: u64,
+    pub num_bytes: u64,
+    #[serde(serialize_with = "ser_hex", deserialize_with = "de_hex")]
+    pub xxh3_64: u64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Totals {
+    pub num_frames: u64,
+    pub num_episodes: u64,
+    pub num_tasks: u64,
+    pub num_shards: u64,
+    /// Bytes of the shard files together.
+    pub num_bytes: u64,
+}
+
+/// The parsed `manifest.json`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Manifest {
+    pub format: String,
+    pub version: u32,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub created_by: Option<String>,
+    pub features: Schema,
+    pub tasks: Vec<Task>,
+    pub episodes: EpisodeTableEntry,
+    pub shards: Vec<ShardEntry>,
+    pub totals: Totals,
+}
+
+#[derive(Deserialize)]
+struct Header {
+    format: serde_json::Value,
+    version: serde_json::Value,
+}
+
+impl Manifest {
+    /// Parses and checks a manifest's own consistency (no file access).
+    pub fn parse(path: &Path, text: &str) -> Result<Manifest> {
+        // Format and version first, so that a future version with other fields reports the
+        // version instead of an unknown field.
+        let header: Header = serde_json::from_str(text).map_err(|e| StoreError::BadManifest {
+            path: path.into(),
+            reason: format!("not a tempsample-store manifest: {e}"),
+        })?;
+        if header.format.as_str() != Some(FORMAT_NAME) {
+            return Err(StoreError::UnsupportedFormat {
+                path: path.into(),
+                field: "format",
+                found: header.format.to_string(),
+                expected: FORMAT_NAME.into(),
+            });
+        }
+        if header.version.as_u64() != Some(u64::from(FORMAT_VERSION)) {
+            return Err(StoreError::UnsupportedFormat {
+                path: path.into(),
+                field: "version",
+                found: header.version.to_string(),
+                expected: FORMAT_VERSION.to_string(),
+            });
+        }
+        let m: Manifest = serde_json::from_str(text).map_err(|e| StoreError::BadManifest {
+            path: path.into(),
+            reason: e.to_string().replace('\u{1}', ": "),
+        })?;
+        m.check(path)?;
+        Ok(m)
+    }
+
+    fn check(&self, path: &Path) -> Result<()> {
+        let bad = |reason: String| {
+            Err(StoreError::BadManifest {
+                path: path.into(),
+                reason,
+            })
+        };
+        let t = &self.totals;
+        if t.num_shards != self.shards.len() as u64 {
+            return bad(format!(
+                "totals.num_shards is {} but the shard list has {} entries",
+                t.num_shards,
+                self.shards.len()
+            ));
+        }
+        if t.num_tasks != self.tasks.len() as u64 {
+            return bad(format!(
+                "totals.num_tasks is {} but the task list has {} entries",
+                t.num_tasks,
+                self.tasks.len()
+            ));
+        }
+        if t.num_episodes != self.episodes.num_episodes {
+            return bad(format!(
+                "totals.num_episodes is {} but episodes.num_episodes is {}",
+                t.num_episodes, self.episodes.num_episodes
+            ));
+        }
+        let frames = self
+            .shards
+            .iter()
+            .try_fold(0u64, |a, s| a.checked_add(s.num_frames));
+        if frames != Some(t.num_frames) {
+            return bad(format!(
+                "totals.num_frames is {} but the shards hold {} frames",
+                t.num_frames,
+                frames.map_or("too many".into(), |f| f.to_string())
+            ));
+        }
+        let bytes = self
+            .shards
+            .iter()
+            .try_fold(0u64, |a, s| a.checked_add(s.num_bytes));
+        if bytes != Some(t.num_bytes) {
+            return bad(format!(
+                "totals.num_bytes is {} but the shards hold {} bytes",
+                t.num_bytes,
+                bytes.map_or("too many".into(), |b| b.to_string())
+            ));
+        }
+        // Lets gather compute global ids in i64 without overflow checks.
+        if t.num_frames > i64::MAX as u64 / 2 {
+            return bad(format!("totals.num_frames {} is too large", t.num_frames));
+        }
+        for (i, task) in self.tasks.iter().enumerate() {
+            if self.tasks[..i].iter().any(|o| o.name == task.name) {
+                return bad(format!("task name {:?} appears twice in tasks", task.name));
+            }
+        }
+        if self.episodes.file.contains("..") || self.episodes.file.starts_with('/') {
+            return bad(format!(
+                "episodes.file {:?} leaves the store directory",
+                self.episodes.file
+            ));
+        }
+        for (i, s) in self.shards.iter().enumerate() {
+            if s.file.contains("..") || s.file.starts_with('/') {
+                return bad(format!(
+                    "shards[{i}].file {:?} leaves the store directory",
+                    s.file
+                ));
+            }
+            if s.num_frames == 0 {
+                return bad(format!("shards[{i}] ({}) has num_frames 0", s.file));
+            }
+            if self.shards[..i].iter().any(|o| o.file == s.file) {
+                return bad(format!("shards[{i}].file {:?} is listed twice", s.file));
+            }
+        }
+        Ok(())
+    }
+
+    pub fn to_json_pretty(&self) -> String {
+        let mut s = serde_json::to_string_pretty(self).expect("manifest serialises");
+        s.push('\n');
+        s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn schema_keeps_order_and_validates() {
+        let s = Schema::from_json(
+            r#"{"b": {"dtype": "float32", "shape": [7]}, "a": {"dtype": "uint8", "shape": [2, 3], "names": ["x"]}}"#,
+        )
+        .unwrap();
+        assert_eq!(s.names(), ["b", "a"]);
+        assert_eq!(s.0[1].row_bytes(), 6);
+        let back = Schema::from_json(&s.to_json()).unwrap();
+        assert_eq!(back, s);
+
+        let err = Schema::from_json(r#"{"x": {"dtype": "video", "shape": [3]}}"#).unwrap_err();
+        assert!(
+            matches!(&err, StoreError::InvalidSchema { feature, .. } if feature == "x"),
+            "{err}"
+        );
+        assert!(err.to_string().contains("video"), "{err}");
+        let err = Schema::from_json(r#"{"x": {"dtype": "int8", "shape": [0]}}"#).unwrap_err();
+        assert!(err.to_string().contains("> 0"), "{err}");
+        let err =
+            Schema::from_json(r#"{"x": {"dtype": "int8", "shape": [1], "shpae": 1}}"#).unwrap_err();
+        assert!(err.to_string().contains("shpae"), "{err}");
+        let err = Schema::from_json(
+            r#"{"x": {"dtype": "int8", "shape": [1]}, "x": {"dtype": "int8", "shape": [1]}}"#,
+        )
+        .unwrap_err();
+        assert!(err.to_string().contains("twice"), "{err}");
+        assert!(Schema::from_json("{}").is_err());
+    }
+}

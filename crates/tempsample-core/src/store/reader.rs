@@ -1,0 +1,418 @@
+//! Opening a store: cheap consistency checks, then one read-only mmap per shard.
+
+use std::fs::{self, File};
+use std::os::unix::fs::FileExt;
+use std::path::{Path, PathBuf};
+
+use memmap2::{Advice as MmapAdvice, Mmap};
+
+use super::error::{Result, StoreError};
+use super::fsutil::hash_file;
+use super::manifest::{Manifest, Schema, LOCK_FILE, MANIFEST_FILE, SHARDS_DIR};
+use super::safetensors::{check_header, header_len};
+use super::table::{self, Episode};
+
+/// Access pattern hint passed to `madvise` for every shard.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Advice {
+    /// `MADV_RANDOM`: fault in only the touched page. Random row gathers from a cold cache run
+    /// about 10x faster than with the kernel's read-around.
+    #[default]
+    Random,
+    /// The kernel default (read-around): better for sequential scans.
+    Normal,
+    /// `MADV_SEQUENTIAL`: aggressive read-ahead.
+    Sequential,
+}
+
+impl Advice {
+    pub fn from_name(name: &str) -> Option<Advice> {
+        match name {
+            "random" => Some(Advice::Random),
+            "normal" => Some(Advice::Normal),
+            "sequential" => Some(Advice::Sequential),
+            _ => None,
+        }
+    }
+}
+
+pub(crate) struct Shard {
+    pub(crate) path: PathBuf,
+    /// `None` only inside `verify` for a shard that failed its checks.
+    pub(crate) map: Option<Mmap>,
+    /// Absolute byte offset of each feature's data (schema order).
+    pub(crate) offsets: Vec<u64>,
+}
+
+/// An open, validated, read-only store.
+pub struct Store {
+    pub(crate) root: PathBuf,
+    pub(crate) manifest: Manifest,
+    pub(crate) manifest_text: String,
+    pub(crate) shards: Vec<Shard>,
+    pub(crate) episodes: Vec<Episode>,
+    /// Global index of each episode's first frame, plus the total at the end.
+    pub(crate) starts: Vec<u64>,
+    pub(crate) row_bytes: Vec<u64>,
+}
+
+impl std::fmt::Debug for Store {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Store")
+            .field("root", &self.root)
+            .field("num_frames", &self.num_frames())
+            .field("num_episodes", &self.num_episodes())
+            .finish()
+    }
+}
+
+/// Describes the leftovers of a writer that never committed, for the error message.
+fn describe_incomplete(root: &Path) -> Option<String> {
+    let shards = fs::read_dir(root.join(SHARDS_DIR))
+        .map(|d| {
+            d.filter_map(|e| e.ok())
+                .filter(|e| e.file_name().to_string_lossy().starts_with("shard-"))
+                .count()
+        })
+        .unwrap_or(0);
+    let lock = root.join(LOCK_FILE).exists();
+    let tmp = root.join("manifest.json.tmp").exists();
+    if shards == 0 && !lock && !tmp {
+        return None;
+    }
+    Some(format!(
+        "{shards} shard file(s){}{}; the writer was killed or aborted before commit",
+        if lock { ", a writer lock file" } else { "" },
+        if tmp {
+            ", a half-written manifest.json.tmp"
+        } else {
+            ""
+        },
+    ))
+}
+
+impl Store {
+    /// Opens and checks a store: manifest, episode table, every shard's size and header.
+    /// Checksums are left to [`Store::verify`].
+    pub fn open(root: impl AsRef<Path>, advice: Advice) -> Result<Store> {
+        Store::load(root.as_ref(), advice, None)
+    }
+
+    /// With `problems`, shard failures are collected instead of returned (for `verify`).
+    fn load(
+        root: &Path,
+        advice: Advice,
+        mut problems: Option<&mut Vec<StoreError>>,
+    ) -> Result<Store> {
+        if !root.is_dir() {
+            return Err(StoreError::NotFound {
+                path: root.into(),
+                what: "store directory".into(),
+            });
+        }
+        let mpath = root.join(MANIFEST_FILE);
+        let manifest_text = match fs::read_to_string(&mpath) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                return Err(match describe_incomplete(root) {
+                    Some(detail) => StoreError::Incomplete {
+                        path: root.into(),
+                        detail,
+                    },
+                    None => StoreError::NotFound {
+                        path: mpath,
+                        what: "manifest.json (not a store)".into(),
+                    },
+                });
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::InvalidData => {
+                return Err(StoreError::BadManifest {
+                    path: mpath,
+                    reason: "is not UTF-8 text".into(),
+                });
+            }
+            Err(e) => return Err(StoreError::io(mpath, "read", e)),
+        };
+        let manifest = Manifest::parse(&mpath, &manifest_text)?;
+
+        let tpath = root.join(&manifest.episodes.file);
+        let table_bytes = fs::read(&tpath).map_err(|e| StoreError::io(&tpath, "open", e))?;
+        if table_bytes.len() as u64 != manifest.episodes.num_bytes {
+            return Err(StoreError::SizeMismatch {
+                path: tpath,
+                expected: manifest.episodes.num_bytes,
+                actual: table_bytes.len() as u64,
+            });
+        }
+        let episodes = table::decode(&tpath, &table_bytes, manifest.episodes.num_episodes)?;
+        check_episodes(&tpath, &manifest, &episodes)?;
+        let mut starts = Vec::with_capacity(episodes.len() + 1);
+        let mut at = 0u64;
+        starts.push(0);
+        for e in &episodes {
+            at += e.length;
+            starts.push(at);
+        }
+
+        let mut shards = Vec::with_capacity(manifest.shards.len());
+        for entry in &manifest.shards {
+            let path = root.join(&entry.file);
+            match open_shard(
+                &path,
+                &manifest.features,
+                entry.num_frames,
+                entry.num_bytes,
+                advice,
+            ) {
+                Ok(s) => shards.push(s),
+                Err(e) => match problems.as_deref_mut() {
+                    Some(p) => {
+                        p.push(e);
+                        shards.push(Shard {
+                            path,
+                            map: None,
+                            offsets: Vec::new(),
+                        });
+                    }
+                    None => return Err(e),
+                },
+            }
+        }
+        let row_bytes = manifest.features.0.iter().map(|f| f.row_bytes()).collect();
+        Ok(Store {
+            root: root.into(),
+            manifest,
+            manifest_text,
+            shards,
+            episodes,
+            starts,
+            row_bytes,
+        })
+    }
+
+    /// Full check: everything `open` checks, for every shard, plus the xxh3-64 checksum of
+    /// every file. Returns the problems found; empty means the store is intact.
+    pub fn verify_path(root: impl AsRef<Path>) -> Vec<StoreError> {
+        let root = root.as_ref();
+        let mut problems = Vec::new();
+        let store = match Store::load(root, Advice::Normal, Some(&mut problems)) {
+            Ok(s) => s,
+            Err(e) => {
+                problems.push(e);
+                return problems;
+            }
+        };
+        problems.extend(store.verify_checksums());
+        problems
+    }
+
+    /// Checksums of the episode table and of every shard that passed the open checks.
+    pub fn verify(&self) -> Vec<StoreError> {
+        Store::verify_path(&self.root)
+    }
+
+    fn verify_checksums(&self) -> Vec<StoreError> {
+        let mut problems = Vec::new();
+        let mut check = |path: &Path, expected_hash: u64, expected_len: u64| match hash_file(path) {
+            Ok((_, len)) if len != expected_len => problems.push(StoreError::SizeMismatch {
+                path: path.into(),
+                expected: expected_len,
+                actual: len,
+            }),
+            Ok((h, _)) if h != expected_hash => problems.push(StoreError::ChecksumMismatch {
+                path: path.into(),
+                expected: expected_hash,
+                actual: h,
+            }),
+            Ok(_) => {}
+            Err(e) => problems.push(e),
+        };
+        let e = &self.manifest.episodes;
+        check(&self.root.join(&e.file), e.xxh3_64, e.num_bytes);
+        for (shard, entry) in self.shards.iter().zip(&self.manifest.shards) {
+            if shard.map.is_some() {
+                check(&shard.path, entry.xxh3_64, entry.num_bytes);
+            }
+        }
+        problems
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.root
+    }
+
+    pub fn manifest(&self) -> &Manifest {
+        &self.manifest
+    }
+
+    /// The manifest exactly as stored.
+    pub fn manifest_text(&self) -> &str {
+        &self.manifest_text
+    }
+
+    pub fn schema(&self) -> &Schema {
+        &self.manifest.features
+    }
+
+    pub fn num_frames(&self) -> u64 {
+        self.manifest.totals.num_frames
+    }
+
+    pub fn num_episodes(&self) -> u64 {
+        self.episodes.len() as u64
+    }
+
+    pub fn num_tasks(&self) -> u64 {
+        self.manifest.tasks.len() as u64
+    }
+
+    pub fn episodes(&self) -> &[Episode] {
+        &self.episodes
+    }
+
+    /// Global index of each episode's first frame (length `num_episodes`).
+    pub fn episode_starts(&self) -> &[u64] {
+        &self.starts[..self.episodes.len()]
+    }
+
+    /// Episode holding global frame `index` (which must be `< num_frames`).
+    pub(crate) fn episode_of(&self, index: u64) -> usize {
+        self.starts.partition_point(|&s| s <= index) - 1
+    }
+
+    /// Bytes of one frame of feature `i`.
+    pub fn row_bytes(&self, feature: usize) -> u64 {
+        self.row_bytes[feature]
+    }
+
+    /// Resolves a feature name, or names the ones that exist.
+    pub fn feature_index(&self, name: &str) -> Result<usize> {
+        self.manifest
+            .features
+            .get(name)
+            .map(|(i, _)| i)
+            .ok_or_else(|| StoreError::UnknownFeature {
+                name: name.into(),
+                available: self.manifest.features.names(),
+            })
+    }
+}
+
+/// The table must tile the shards in order: episode after episode, each inside its shard.
+fn check_episodes(path: &Path, m: &Manifest, episodes: &[Episode]) -> Result<()> {
+    let bad = |reason: String| {
+        Err(StoreError::BadEpisodeTable {
+            path: path.into(),
+            reason,
+        })
+    };
+    let (mut shard, mut row) = (0usize, 0u64);
+    let mut frames = 0u64;
+    for (i, e) in episodes.iter().enumerate() {
+        if e.task as usize >= m.tasks.len() {
+            return bad(format!(
+                "episode {i} has task {} but the manifest lists {} tasks",
+                e.task,
+                m.tasks.len()
+            ));
+        }
+        if e.length == 0 {
+            return bad(format!("episode {i} has length 0"));
+        }
+        let Some(s) = m.shards.get(e.shard as usize) else {
+            return bad(format!(
+                "episode {i} points at shard {} but the manifest lists {} shards",
+                e.shard,
+                m.shards.len()
+            ));
+        };
+        let end = e.first_row.checked_add(e.length);
+        if !matches!(end, Some(end) if end <= s.num_frames) {
+            return bad(format!(
+                "episode {i} points at rows [{}, {}) of shard {} ({}), which holds {} frames",
+                e.first_row,
+                e.first_row as u128 + e.length as u128,
+                e.shard,
+                s.file,
+                s.num_frames
+            ));
+        }
+        if shard < m.shards.len() && row == m.shards[shard].num_frames {
+            shard += 1;
+            row = 0;
+        }
+        if e.shard as usize != shard || e.first_row != row {
+            return bad(format!(
+                "episode {i} starts at shard {} row {}, expected shard {shard} row {row} \
+                 (episodes must tile the shards in order)",
+                e.shard, e.first_row
+            ));
+        }
+        row += e.length;
+        frames += e.length;
+    }
+    let covered = match m.shards.len() {
+        0 => true,
+        n => shard == n - 1 && row == m.shards[n - 1].num_frames,
+    };
+    if !covered || frames != m.totals.num_frames {
+        return bad(format!(
+            "episodes cover {frames} frames ending at shard {shard} row {row}, but the manifest lists \
+             {} frames in {} shards",
+            m.totals.num_frames,
+            m.shards.len()
+        ));
+    }
+    Ok(())
+}
+
+fn open_shard(
+    path: &Path,
+    schema: &Schema,
+    num_frames: u64,
+    num_bytes: u64,
+    advice: Advice,
+) -> Result<Shard> {
+    let file = File::open(path).map_err(|e| StoreError::io(path, "open", e))?;
+    let len = file
+        .metadata()
+        .map_err(|e| StoreError::io(path, "stat", e))?
+        .len();
+    if len != num_bytes {
+        return Err(StoreError::SizeMismatch {
+            path: path.into(),
+            expected: num_bytes,
+            actual: len,
+        });
+    }
+    // One read usually covers the whole header (a few hundred bytes).
+    let mut head = vec![0u8; 4096.min(len as usize)];
+    file.read_exact_at(&mut head, 0)
+        .map_err(|e| StoreError::io(path, "read", e))?;
+    let n = header_len(path, &head, len)? as usize;
+    if 8 + n > head.len() {
+        head.resize(8 + n, 0);
+        file.read_exact_at(&mut head, 0)
+            .map_err(|e| StoreError::io(path, "read", e))?;
+    }
+    let offsets = check_header(path, &head[8..8 + n], schema, num_frames, len)?;
+    // SAFETY: the map is read-only and the store is immutable by contract. We checked the
+    // size just now, so every offset we read is inside the file as it is; a file truncated
+    // by someone else *after* this point would raise SIGBUS on access (documented in
+    // docs/store-format.md), which no mmap reader can prevent.
+    let map = unsafe { Mmap::map(&file) }.map_err(|e| StoreError::io(path, "mmap", e))?;
+    let hint = match advice {
+        Advice::Random => Some(MmapAdvice::Random),
+        Advice::Sequential => Some(MmapAdvice::Sequential),
+        Advice::Normal => None,
+    };
+    if let Some(h) = hint {
+        map.advise(h)
+            .map_err(|e| StoreError::io(path, "madvise", e))?;
+    }
+    Ok(Shard {
+        path: path.into(),
+        map: Some(map),
+        offsets,
+    })
+}
