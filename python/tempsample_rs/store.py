@@ -1,1 +1,532 @@
-"""Trajectory store: placeholder until the store work lands."""
+"""The sharded trajectory store: write episodes once, gather rows and windows fast.
+
+A store is a directory holding ``manifest.json``, a binary episode table and safetensors shards
+(``docs/store-format.md``). :class:`StoreWriter` writes one; :meth:`Store.open` maps it and
+:meth:`Store.gather` copies frames (optionally windows of frames around each id, LeRobot's
+``delta_timestamps`` in frame units) into numpy arrays, with the GIL released.
+
+Example::
+
+    features = {"observation.state": {"dtype": "float32", "shape": [7]},
+                "action": {"dtype": "float32", "shape": [7]}}
+    with StoreWriter("data/store", features) as w:
+        w.add_episode("pick", {"observation.state": obs, "action": act}, instruction="pick it")
+    store = Store.open("data/store")
+    batch = store.gather([0, 5, 9], deltas={"action": range(16)})
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import warnings
+from pathlib import Path
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
+
+import numpy as np
+
+from tempsample_rs import _core
+from tempsample_rs.errors import (
+    GatherIndexError,
+    InvalidArgumentError,
+    SchemaError,
+    UnknownFeatureError,
+)
+
+__all__ = [
+    "DEFAULT_SHARD_BYTES",
+    "FORMAT_NAME",
+    "FORMAT_VERSION",
+    "Store",
+    "StoreWriter",
+    "verify",
+]
+
+#: Value of the manifest's ``format`` field.
+FORMAT_NAME: str = _core.STORE_FORMAT_NAME
+#: Store layout version written and read by this library.
+FORMAT_VERSION: int = _core.STORE_FORMAT_VERSION
+#: Default target size of one shard file.
+DEFAULT_SHARD_BYTES: int = 256 << 20
+
+PathLike = Union[str, "os.PathLike[str]"]
+
+_DTYPES = (
+    "float16",
+    "float32",
+    "float64",
+    "int8",
+    "int16",
+    "int32",
+    "int64",
+    "uint8",
+    "uint16",
+    "uint32",
+    "uint64",
+    "bool",
+)
+_META = ("index", "episode_index", "frame_index", "task_index")
+_INT64_MAX = np.iinfo(np.int64).max
+
+
+def _normalize_features(features: Any) -> Dict[str, Dict[str, Any]]:
+    if not isinstance(features, Mapping) or not features:
+        raise SchemaError(
+            "features must be a non-empty dict of name -> {'dtype': ..., 'shape': [...]}, "
+            f"got {features!r}"
+        )
+    out: Dict[str, Dict[str, Any]] = {}
+    for name, spec in features.items():
+        if not isinstance(name, str):
+            raise SchemaError(f"feature names must be strings, got {name!r}")
+        if not isinstance(spec, Mapping):
+            raise SchemaError(f"feature {name!r}: expected {{'dtype': ..., 'shape': [...]}}, got {spec!r}")
+        entry = dict(spec)
+        dtype = entry.get("dtype")
+        if isinstance(dtype, (type, np.dtype)):
+            dtype = np.dtype(dtype).name
+        entry["dtype"] = dtype
+        shape = entry.get("shape")
+        if isinstance(shape, (tuple, list)):
+            entry["shape"] = [int(d) if isinstance(d, (int, np.integer)) else d for d in shape]
+        out[name] = entry
+    return out
+
+
+def _index_array(values: Any, what: str) -> np.ndarray:
+    arr = np.asarray(values)
+    if arr.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    if arr.ndim != 1:
+        raise InvalidArgumentError(f"{what} must be a 1-D array of ints, got shape {arr.shape}")
+    if arr.dtype.kind not in "iu":
+        raise InvalidArgumentError(f"{what} must hold integers, got dtype {arr.dtype}")
+    if arr.dtype.kind == "u" and arr.dtype.itemsize == 8 and int(arr.max()) > _INT64_MAX:
+        pos = int(arr.argmax())
+        raise GatherIndexError(f"{what}[{pos}] = {int(arr[pos])} is out of range")
+    return np.ascontiguousarray(arr, dtype=np.int64)
+
+
+class StoreWriter:
+    """Writes a new store directory, one episode at a time.
+
+    Use it as a context manager: the store is committed on a clean exit; on an exception
+    everything written so far is removed and no store exists at ``path``. Memory use is
+    bounded by one shard buffer (``shard_bytes`` plus one episode).
+
+    Args:
+        path: Directory to create. Must not exist, be empty, or (with ``overwrite=True``) hold a
+            store or an uncommitted writer's leftovers. A second writer on the same path fails
+            with :class:`~tempsample_rs.errors.StoreExistsError`.
+        features: Feature schema in LeRobot ``info.json`` form:
+            ``{"observation.state": {"dtype": "float32", "shape": [7]}, ...}``. dtypes:
+            float16/32/64, int8..64, uint8..64, bool. An optional ``names`` entry is kept.
+        shard_bytes: Target shard file size. Episodes are never split across shards.
+        allow_nan: Store NaN/inf in float features instead of raising ``SchemaError``.
+        overwrite: Replace an existing store at ``path`` (only store files are removed).
+        allow_empty: Allow committing a store with zero episodes (it opens with
+            ``num_frames == 0``); by default such a commit raises ``StoreError``.
+        fsync: fsync every file and directory (turn off only for scratch data).
+    """
+
+    def __init__(
+        self,
+        path: PathLike,
+        features: Mapping[str, Mapping[str, Any]],
+        *,
+        shard_bytes: int = DEFAULT_SHARD_BYTES,
+        allow_nan: bool = False,
+        overwrite: bool = False,
+        allow_empty: bool = False,
+        fsync: bool = True,
+    ) -> None:
+        self._done = True  # until the core writer exists, __del__ has nothing to warn about
+        self._features = _normalize_features(features)
+        if not isinstance(shard_bytes, (int, np.integer)) or shard_bytes <= 0:
+            raise InvalidArgumentError(f"shard_bytes must be an int > 0, got {shard_bytes!r}")
+        self._core = _core.StoreWriterCore(
+            os.fspath(path),
+            json.dumps(self._features),
+            int(shard_bytes),
+            bool(allow_nan),
+            bool(overwrite),
+            bool(allow_empty),
+            bool(fsync),
+        )
+        self._dtypes = {n: np.dtype(s["dtype"]).newbyteorder("<") for n, s in self._features.items()}
+        self._done = False
+
+    @property
+    def path(self) -> Path:
+        """The store directory."""
+        return Path(self._core.path)
+
+    @property
+    def num_episodes(self) -> int:
+        """Episodes added so far."""
+        return int(self._core.num_episodes)
+
+    @property
+    def num_frames(self) -> int:
+        """Frames added so far."""
+        return int(self._core.num_frames)
+
+    def add_episode(
+        self,
+        task: str,
+        data: Mapping[str, Any],
+        instruction: Optional[str] = None,
+    ) -> int:
+        """Appends one episode and returns its ``episode_index``.
+
+        Args:
+            task: Task name; tasks get indices in order of first appearance.
+            data: One array ``[T, *shape]`` per declared feature, all with the same ``T > 0``.
+                numpy arrays must have the declared dtype; other sequences are converted to it.
+            instruction: Language instruction of the task (stored once per task).
+
+        Raises:
+            SchemaError: missing/extra features, wrong dtype or shape, empty episode, different
+                ``T`` across features, or NaN/inf without ``allow_nan`` (the message names the
+                feature, the episode and the expected vs actual value). Nothing is written.
+        """
+        if not isinstance(task, str):
+            raise InvalidArgumentError(f"task must be a task name (str), got {task!r}")
+        if instruction is not None and not isinstance(instruction, str):
+            raise InvalidArgumentError(f"instruction must be a str or None, got {instruction!r}")
+        if not isinstance(data, Mapping):
+            raise InvalidArgumentError(f"data must be a dict of feature name -> array, got {type(data)}")
+        episode = self.num_episodes
+        items: List[Tuple[str, str, List[int], np.ndarray]] = []
+        for name, value in data.items():
+            if not isinstance(name, str):
+                raise SchemaError(f"episode {episode}: feature names must be strings, got {name!r}")
+            want = self._dtypes.get(name)
+            if isinstance(value, np.ndarray) or want is None:
+                arr = np.asarray(value)
+            else:
+                try:
+                    arr = np.asarray(value, dtype=want)
+                except (TypeError, ValueError) as exc:
+                    raise SchemaError(
+                        f"episode {episode} (task {task!r}): feature {name!r}: cannot convert to "
+                        f"{want.name}: {exc}"
+                    ) from None
+            if arr.dtype.name not in _DTYPES:
+                raise SchemaError(
+                    f"episode {episode} (task {task!r}): feature {name!r}: dtype is {arr.dtype}, "
+                    f"expected {want.name if want is not None else 'one of ' + ', '.join(_DTYPES)}"
+                )
+            if arr.dtype.byteorder == ">":
+                arr = arr.astype(arr.dtype.newbyteorder("<"))
+            arr = np.ascontiguousarray(arr)
+            items.append((name, arr.dtype.name, list(arr.shape), arr.reshape(-1).view(np.uint8)))
+        return int(self._core.add_episode(task, instruction, items))
+
+    def commit(self) -> Path:
+        """Writes the episode table and the manifest; returns the store path."""
+        path = Path(self._core.commit())
+        self._done = True
+        return path
+
+    def close(self) -> Path:
+        """Same as :meth:`commit`."""
+        return self.commit()
+
+    def abort(self) -> None:
+        """Removes everything written; no store is left at the path."""
+        self._done = True
+        self._core.abort()
+
+    def __enter__(self) -> StoreWriter:
+        return self
+
+    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
+        if self._done:
+            return
+        if exc_type is None:
+            try:
+                self.commit()
+            except BaseException:
+                self.abort()
+                raise
+        else:
+            self.abort()
+
+    def __del__(self) -> None:
+        if not getattr(self, "_done", True):
+            warnings.warn(
+                f"StoreWriter({str(self.path)!r}) was garbage-collected without commit(); "
+                "its partial files are removed",
+                ResourceWarning,
+                stacklevel=2,
+            )
+
+    def __repr__(self) -> str:
+        return f"StoreWriter({str(self.path)!r}, episodes={self.num_episodes})"
+
+
+class Store:
+    """A read-only, memory-mapped store. Create with :meth:`Store.open`.
+
+    Safe to share between threads; survives ``fork`` (the torch DataLoader's default) and
+    pickles by path for ``spawn`` workers.
+    """
+
+    def __init__(self, core: Any, advice: str = "random") -> None:
+        if not isinstance(core, _core.StoreCore):
+            raise InvalidArgumentError("use Store.open(path) to open a store")
+        self._core = core
+        self._advice = advice
+        manifest = json.loads(core.manifest_json)
+        self._feature_specs: Dict[str, Dict[str, Any]] = {
+            name: {"dtype": spec["dtype"], "shape": list(spec["shape"])}
+            for name, spec in manifest["features"].items()
+        }
+        self._dtypes = {
+            name: np.dtype(spec["dtype"]).newbyteorder("<")
+            for name, spec in self._feature_specs.items()
+        }
+        self._shapes = {name: tuple(spec["shape"]) for name, spec in self._feature_specs.items()}
+        self._task_names = [t["name"] for t in manifest["tasks"]]
+        self._task_instructions = [t.get("instruction") for t in manifest["tasks"]]
+        lengths, tasks, starts, shards = core.episode_table()
+        for a in (lengths, tasks, starts, shards):
+            a.setflags(write=False)
+        self._lengths, self._tasks, self._starts, self._shards = lengths, tasks, starts, shards
+
+    @classmethod
+    def open(cls, path: PathLike, *, advice: str = "random") -> Store:
+        """Opens and checks a store (manifest, episode table, shard sizes and headers).
+
+        Args:
+            path: The store directory.
+            advice: ``madvise`` hint for the shard maps: ``"random"`` (default; a cold random
+                gather faults in only the touched pages), ``"normal"`` (kernel read-around) or
+                ``"sequential"``.
+
+        Raises:
+            StoreNotFoundError: no directory or a missing file.
+            StoreFormatError: malformed manifest or unsupported format version.
+            StoreCorruptError: sizes, headers or the episode table disagree with the manifest,
+                or the directory holds an uncommitted writer's files.
+        """
+        return cls(_core.StoreCore.open(os.fspath(path), advice), advice)
+
+    # -- metadata ---------------------------------------------------------------------------
+
+    @property
+    def path(self) -> Path:
+        """The store directory."""
+        return Path(self._core.path)
+
+    @property
+    def manifest(self) -> Dict[str, Any]:
+        """The parsed ``manifest.json`` (a fresh dict on every access)."""
+        return json.loads(self._core.manifest_json)
+
+    @property
+    def num_frames(self) -> int:
+        """Total frames; global frame ids are ``0 .. num_frames - 1``."""
+        return int(self._core.num_frames)
+
+    @property
+    def num_episodes(self) -> int:
+        """Number of episodes."""
+        return int(self._core.num_episodes)
+
+    @property
+    def num_tasks(self) -> int:
+        """Number of distinct tasks."""
+        return int(self._core.num_tasks)
+
+    @property
+    def task_names(self) -> List[str]:
+        """Task names by ``task_index``."""
+        return list(self._task_names)
+
+    @property
+    def task_instructions(self) -> List[Optional[str]]:
+        """Language instruction of each task (``None`` where none was given)."""
+        return list(self._task_instructions)
+
+    @property
+    def episode_lengths(self) -> np.ndarray:
+        """Frames per episode (int64, read-only)."""
+        return self._lengths
+
+    @property
+    def episode_tasks(self) -> np.ndarray:
+        """``task_index`` of each episode (int64, read-only)."""
+        return self._tasks
+
+    @property
+    def episode_starts(self) -> np.ndarray:
+        """Global index of each episode's first frame (int64, read-only)."""
+        return self._starts
+
+    @property
+    def episode_shards(self) -> np.ndarray:
+        """Shard number of each episode (int64, read-only)."""
+        return self._shards
+
+    @property
+    def features(self) -> Dict[str, Dict[str, Any]]:
+        """Feature schema: name -> ``{"dtype": str, "shape": [..]}``."""
+        return {n: {"dtype": s["dtype"], "shape": list(s["shape"])} for n, s in self._feature_specs.items()}
+
+    def __len__(self) -> int:
+        return self.num_frames
+
+    def __repr__(self) -> str:
+        return (
+            f"Store({str(self.path)!r}, num_frames={self.num_frames}, "
+            f"num_episodes={self.num_episodes}, num_tasks={self.num_tasks})"
+        )
+
+    def __reduce__(self) -> Tuple[Any, Tuple[Any, ...]]:
+        return (_reopen, (str(self.path), self._advice))
+
+    def verify(self) -> List[str]:
+        """Runs every check, including full xxh3-64 checksums; returns the problems found
+        (empty list: the store is intact)."""
+        return list(self._core.verify())
+
+    # -- gather -----------------------------------------------------------------------------
+
+    def gather(
+        self,
+        index: Any,
+        deltas: Optional[Mapping[str, Iterable[int]]] = None,
+        features: Optional[Union[str, Sequence[str]]] = None,
+        out: Optional[Mapping[str, np.ndarray]] = None,
+        *,
+        episode_index: Any = None,
+        threads: Optional[int] = None,
+    ) -> Dict[str, np.ndarray]:
+        """Copies the frames of global ids ``index`` (and windows around them) into arrays.
+
+        Args:
+            index: Global frame ids (any integer array or sequence), shape ``[B]``.
+            deltas: Per-feature frame offsets, e.g. ``{"observation.state": [-1, 0],
+                "action": range(16)}``. Such a feature comes back as ``[B, T, *shape]`` with a
+                ``<feature>_is_pad`` bool ``[B, T]`` mask; frames outside the episode repeat
+                its first/last frame and are marked ``True``.
+            features: Features to return (default: all).
+            out: Arrays from a previous call (same ``B``, deltas and features) to fill in place;
+                each must have exactly the shape and dtype this call would allocate.
+            episode_index: Each id's episode (e.g. from the sampler); checked, and it skips
+                the binary search.
+            threads: Copy threads (default ``TEMPSAMPLE_NUM_THREADS`` or the CPU count); small
+                gathers always run on the calling thread.
+
+        Returns:
+            Each selected feature, ``<feature>_is_pad`` for those with deltas, and int64 ``[B]``
+            ``index``, ``episode_index``, ``frame_index`` (within the episode), ``task_index``.
+
+        Raises:
+            GatherIndexError: an id outside ``[0, num_frames)`` (the message names it).
+            UnknownFeatureError: a feature the store does not have.
+            InvalidArgumentError: non-integer deltas, a bad ``out`` array or ``episode_index``.
+        """
+        idx = _index_array(index, "index")
+        ep = None if episode_index is None else _index_array(episode_index, "episode_index")
+        names = self._select(features)
+        windows = self._windows(deltas, names, features is not None)
+        if threads is not None and (not isinstance(threads, (int, np.integer)) or threads < 1):
+            raise InvalidArgumentError(f"threads must be an int >= 1, got {threads!r}")
+        reuse = dict(out) if out is not None else {}
+        b = len(idx)
+
+        result: Dict[str, np.ndarray] = {}
+        pads: Dict[str, np.ndarray] = {}
+        requests = []
+        for name in names:
+            d = windows.get(name)
+            shape = (b, *self._shapes[name]) if d is None else (b, len(d), *self._shapes[name])
+            typed = self._buffer(reuse, name, shape, self._dtypes[name])
+            pad = None
+            if d is not None:
+                pad = self._buffer(reuse, f"{name}_is_pad", (b, len(d)), np.dtype(np.bool_))
+                pads[f"{name}_is_pad"] = pad
+            result[name] = typed
+            requests.append((name, d, typed.view(np.uint8), pad))
+        meta = [self._buffer(reuse, key, (b,), np.dtype(np.int64)) for key in _META]
+        if reuse:
+            raise InvalidArgumentError(
+                f"out has arrays this gather does not produce: {sorted(reuse)}"
+            )
+        self._core.gather_into(idx, ep, requests, meta, None if threads is None else int(threads))
+        result.update(pads)
+        result.update(zip(_META, meta))
+        return result
+
+    def _select(self, features: Optional[Union[str, Sequence[str]]]) -> List[str]:
+        if features is None:
+            return list(self._feature_specs)
+        names = [features] if isinstance(features, str) else list(features)
+        for n in names:
+            if n not in self._feature_specs:
+                raise UnknownFeatureError(
+                    f"unknown feature {n!r}; the store has: {', '.join(self._feature_specs)}"
+                )
+        if len(set(names)) != len(names):
+            raise InvalidArgumentError(f"features lists a name twice: {names}")
+        return names
+
+    def _windows(
+        self, deltas: Optional[Mapping[str, Iterable[int]]], names: List[str], explicit: bool
+    ) -> Dict[str, np.ndarray]:
+        if deltas is None:
+            return {}
+        if not isinstance(deltas, Mapping):
+            raise InvalidArgumentError(f"deltas must be a dict of feature -> ints, got {deltas!r}")
+        out = {}
+        for name, values in deltas.items():
+            if name not in self._feature_specs:
+                raise UnknownFeatureError(
+                    f"deltas: unknown feature {name!r}; the store has: {', '.join(self._feature_specs)}"
+                )
+            if explicit and name not in names:
+                raise InvalidArgumentError(f"deltas given for {name!r}, which is not in features={names}")
+            arr = np.asarray(values if isinstance(values, np.ndarray) else list(values))
+            if arr.ndim != 1 or arr.size == 0:
+                raise InvalidArgumentError(
+                    f"deltas[{name!r}] must be a non-empty 1-D sequence of ints, got {values!r}"
+                )
+            if arr.dtype.kind not in "iu":
+                raise InvalidArgumentError(
+                    f"deltas[{name!r}] must be ints (frame offsets), got dtype {arr.dtype}: {values!r}"
+                )
+            if arr.dtype.kind == "u" and int(arr.max()) > _INT64_MAX:
+                raise InvalidArgumentError(f"deltas[{name!r}] holds an offset beyond int64")
+            out[name] = np.ascontiguousarray(arr, dtype=np.int64)
+        return out
+
+    @staticmethod
+    def _buffer(reuse: Dict[str, np.ndarray], key: str, shape: Tuple[int, ...], dtype: np.dtype) -> np.ndarray:
+        given = reuse.pop(key, None)
+        if given is None:
+            return np.empty(shape, dtype=dtype)
+        if not isinstance(given, np.ndarray):
+            raise InvalidArgumentError(f"out[{key!r}] must be a numpy array, got {type(given)}")
+        if given.shape != shape or given.dtype != dtype:
+            raise InvalidArgumentError(
+                f"out[{key!r}] is {given.dtype}{list(given.shape)}, this gather needs {dtype}{list(shape)}"
+            )
+        if not given.flags.c_contiguous or not given.flags.writeable:
+            raise InvalidArgumentError(f"out[{key!r}] must be C-contiguous and writeable")
+        return given
+
+
+def _reopen(path: str, advice: str) -> Store:
+    return Store.open(path, advice=advice)
+
+
+def verify(path: PathLike) -> List[str]:
+    """Checks the store at ``path`` completely (structure and every checksum).
+
+    Unlike :meth:`Store.verify` this also works on a directory that does not open, e.g. one a
+    killed writer left behind. Returns the problems found; an empty list means intact.
+    """
+    return list(_core.verify_store(os.fspath(path)))
