@@ -1,0 +1,122 @@
+"""``tempsample inspect STORE``: what a store holds and how imbalanced its tasks are."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any, Dict, List
+
+import numpy as np
+
+
+def _bytes(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
+        if n < 1024 or unit == "TiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return f"{n} B"  # pragma: no cover
+
+
+def summarize(path: str) -> Dict[str, Any]:
+    """The numbers ``inspect`` prints, as a JSON-able dict."""
+    from tempsample_rs.store import Store
+
+    store = Store.open(path)
+    manifest = store.manifest
+    lengths = store.episode_lengths
+    tasks = store.episode_tasks
+    frames = np.bincount(tasks, weights=lengths, minlength=store.num_tasks).astype(np.int64)
+    episodes = np.bincount(tasks, minlength=store.num_tasks).astype(np.int64)
+    total = max(int(frames.sum()), 1)
+    rows: List[Dict[str, Any]] = []
+    for i, (name, instruction) in enumerate(zip(store.task_names, store.task_instructions)):
+        rows.append(
+            {
+                "task_index": i,
+                "name": name,
+                "instruction": instruction,
+                "episodes": int(episodes[i]),
+                "frames": int(frames[i]),
+                "share": float(frames[i]) / total,
+            }
+        )
+    imbalance = float(frames.max() / frames.min()) if len(frames) and frames.min() > 0 else None
+    return {
+        "path": str(store.path),
+        "format": manifest["format"],
+        "version": manifest["version"],
+        "num_frames": store.num_frames,
+        "num_episodes": store.num_episodes,
+        "num_tasks": store.num_tasks,
+        "num_shards": len(manifest["shards"]),
+        "num_bytes": int(manifest["totals"]["num_bytes"]),
+        "tasks": rows,
+        "imbalance_ratio": imbalance,
+        "features": {
+            name: {**spec, "row_bytes": int(np.dtype(spec["dtype"]).itemsize * int(np.prod(spec["shape"])))}
+            for name, spec in store.features.items()
+        },
+        "shards": [
+            {"file": s["file"], "num_frames": s["num_frames"], "num_bytes": s["num_bytes"]}
+            for s in manifest["shards"]
+        ],
+    }
+
+
+def _print(info: Dict[str, Any], all_shards: bool) -> None:
+    print(f"store    {info['path']}  ({info['format']} v{info['version']})")
+    print(
+        f"frames   {info['num_frames']:,}   episodes {info['num_episodes']:,}   "
+        f"tasks {info['num_tasks']}   shards {info['num_shards']}   size {_bytes(info['num_bytes'])}"
+    )
+    print("\ntasks")
+    width = max([4] + [len(t["name"]) for t in info["tasks"]])
+    print(f"  {'idx':>4}  {'name':<{width}}  {'episodes':>9}  {'frames':>12}  {'share':>7}  instruction")
+    for t in info["tasks"]:
+        print(
+            f"  {t['task_index']:>4}  {t['name']:<{width}}  {t['episodes']:>9,}  {t['frames']:>12,}  "
+            f"{100 * t['share']:>6.2f}%  {t['instruction'] or ''}"
+        )
+    ratio = info["imbalance_ratio"]
+    print(f"imbalance (max/min frames per task): {'n/a' if ratio is None else f'{ratio:.2f}'}")
+    print("\nfeatures")
+    width = max(len(n) for n in info["features"])
+    for name, f in info["features"].items():
+        print(f"  {name:<{width}}  {f['dtype']:<8} {str(f['shape']):<14} {f['row_bytes']:>8} B/frame")
+    print("\nshards")
+    shards = info["shards"]
+    shown = shards if all_shards or len(shards) <= 8 else shards[:4] + shards[-2:]
+    for i, s in enumerate(shown):
+        if not all_shards and len(shards) > 8 and i == 4:
+            print(f"  ... {len(shards) - 6} more (--all-shards lists them)")
+        print(f"  {s['file']}  {s['num_frames']:>10,} frames  {_bytes(s['num_bytes']):>10}")
+    if shards:
+        sizes = np.array([s["num_bytes"] for s in shards])
+        print(
+            f"  shard size min {_bytes(sizes.min())}, median {_bytes(float(np.median(sizes)))}, "
+            f"max {_bytes(sizes.max())}"
+        )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Prints the summary of ``args.store``; returns the exit code."""
+    info = summarize(args.store)
+    if args.json:
+        print(json.dumps(info, indent=2))
+    else:
+        _print(info, args.all_shards)
+    return 0
+
+
+def add_parser(subparsers: Any) -> None:
+    """Registers ``inspect``."""
+    p = subparsers.add_parser(
+        "inspect",
+        help="summarize a store: tasks, imbalance, features, shards",
+        description="Summarize a trajectory store: tasks with episodes, frames and share, the "
+        "imbalance ratio (max/min frames per task), features and shards.",
+    )
+    p.add_argument("store", help="store directory")
+    p.add_argument("--json", action="store_true", help="print JSON instead of tables")
+    p.add_argument("--all-shards", action="store_true", help="list every shard")
+    p.set_defaults(func=run)
