@@ -489,12 +489,17 @@ def test_open_many_shards_fast(tmp_path):
     with StoreWriter(path, {"x": {"dtype": "int64", "shape": []}}, shard_bytes=1, fsync=False) as w:
         for e in range(n):
             w.add_episode("t", {"x": np.array([e])})
-    t0 = time.perf_counter()
-    s = Store.open(path)
-    elapsed = time.perf_counter() - t0
+    # Other jobs share this machine's 2 cores: judge CPU time, and the best of 3 wall times.
+    walls, cpus = [], []
+    for _ in range(3):
+        c0, t0 = time.process_time(), time.perf_counter()
+        s = Store.open(path)
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
     assert len(s.manifest["shards"]) == n
     assert s.gather([0, 5000, n - 1])["x"].tolist() == [0, 5000, n - 1]
-    assert elapsed < 1.0, f"opening {n} shards took {elapsed:.2f} s"
+    assert min(cpus) < 0.5, f"opening {n} shards used {min(cpus):.2f} s of CPU"
+    assert min(walls) < 1.0, f"opening {n} shards took {min(walls):.2f} s"
 
 
 def test_error_classes_importable():

@@ -356,8 +356,9 @@ impl Manifest {
         if t.num_frames > i64::MAX as u64 / 2 {
             return bad(format!("totals.num_frames {} is too large", t.num_frames));
         }
-        for (i, task) in self.tasks.iter().enumerate() {
-            if self.tasks[..i].iter().any(|o| o.name == task.name) {
+        let mut seen = std::collections::HashSet::with_capacity(self.tasks.len());
+        for task in &self.tasks {
+            if !seen.insert(task.name.as_str()) {
                 return bad(format!("task name {:?} appears twice in tasks", task.name));
             }
         }
@@ -367,6 +368,7 @@ impl Manifest {
                 self.episodes.file
             ));
         }
+        let mut seen = std::collections::HashSet::with_capacity(self.shards.len());
         for (i, s) in self.shards.iter().enumerate() {
             if s.file.contains("..") || s.file.starts_with('/') {
                 return bad(format!(
@@ -377,7 +379,7 @@ impl Manifest {
             if s.num_frames == 0 {
                 return bad(format!("shards[{i}] ({}) has num_frames 0", s.file));
             }
-            if self.shards[..i].iter().any(|o| o.file == s.file) {
+            if !seen.insert(s.file.as_str()) {
                 return bad(format!("shards[{i}].file {:?} is listed twice", s.file));
             }
         }

@@ -7,8 +7,11 @@ use std::path::{Path, PathBuf};
 use memmap2::{Advice as MmapAdvice, Mmap};
 
 use super::error::{Result, StoreError};
+use rayon::prelude::*;
+
 use super::fsutil::hash_file;
-use super::manifest::{Manifest, Schema, LOCK_FILE, MANIFEST_FILE, SHARDS_DIR};
+use super::pool;
+use super::manifest::{Manifest, ShardEntry, Schema, LOCK_FILE, MANIFEST_FILE, SHARDS_DIR};
 use super::safetensors::{check_header, header_len};
 use super::table::{self, Episode};
 
@@ -81,7 +84,7 @@ fn describe_incomplete(root: &Path) -> Option<String> {
         return None;
     }
     Some(format!(
-        "{shards} shard file(s){}{}; the writer was killed or aborted before commit",
+        "{shards} shard file(s){}{}: a writer was probably killed or aborted before commit",
         if lock { ", a writer lock file" } else { "" },
         if tmp {
             ", a half-written manifest.json.tmp"
@@ -154,16 +157,21 @@ impl Store {
             starts.push(at);
         }
 
-        let mut shards = Vec::with_capacity(manifest.shards.len());
-        for entry in &manifest.shards {
+        let open_one = |entry: &ShardEntry| {
             let path = root.join(&entry.file);
-            match open_shard(
-                &path,
-                &manifest.features,
-                entry.num_frames,
-                entry.num_bytes,
-                advice,
-            ) {
+            let opened = open_shard(&path, &manifest.features, entry.num_frames, entry.num_bytes, advice);
+            (path, opened)
+        };
+        // Opening is a handful of syscalls per shard; with thousands of shards doing them on
+        // several threads keeps `open` well under a second.
+        let opened: Vec<_> = if manifest.shards.len() >= 256 {
+            pool::pool(1).install(|| manifest.shards.par_iter().map(open_one).collect())
+        } else {
+            manifest.shards.iter().map(open_one).collect()
+        };
+        let mut shards = Vec::with_capacity(manifest.shards.len());
+        for (path, opened) in opened {
+            match opened {
                 Ok(s) => shards.push(s),
                 Err(e) => match problems.as_deref_mut() {
                     Some(p) => {
