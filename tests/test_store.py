@@ -15,7 +15,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from tempsample_rs.errors import (
     GatherIndexError,
     InvalidArgumentError,
@@ -48,9 +47,9 @@ def episode(e: int, start: int, n: int) -> dict:
     return {
         "observation.state": state,
         "action": np.stack([start + t, -t], axis=1).astype(np.float64),
-        "observation.image": ((start + t)[:, None, None, None] + np.arange(48).reshape(4, 4, 3)).astype(
-            np.uint8
-        ),
+        "observation.image": (
+            (start + t)[:, None, None, None] + np.arange(48).reshape(4, 4, 3)
+        ).astype(np.uint8),
         "done": t == n - 1,
     }
 
@@ -149,7 +148,9 @@ def test_gather_rows(store_path, reference):
     assert b["episode_index"].tolist() == ep.tolist()
     assert b["frame_index"].tolist() == (idx - starts[ep]).tolist()
     assert b["task_index"].tolist() == s.episode_tasks[ep].tolist()
-    assert all(b[k].dtype == np.int64 for k in ("index", "episode_index", "frame_index", "task_index"))
+    assert all(
+        b[k].dtype == np.int64 for k in ("index", "episode_index", "frame_index", "task_index")
+    )
     # Any integer dtype or a list works, and gives the same result.
     for alt in (idx.astype(np.uint8), idx.tolist(), idx.astype(np.int64)):
         np.testing.assert_array_equal(s.gather(alt)["action"], b["action"])
@@ -181,7 +182,9 @@ def test_gather_windows_and_pads(store_path, reference):
     ep = np.searchsorted(s.episode_starts, idx, side="right") - 1
     first, last = s.episode_starts[ep], s.episode_starts[ep] + s.episode_lengths[ep] - 1
     want = idx[:, None] + np.arange(4)[None]
-    np.testing.assert_array_equal(b["action"], reference["action"][np.clip(want, first[:, None], last[:, None])])
+    np.testing.assert_array_equal(
+        b["action"], reference["action"][np.clip(want, first[:, None], last[:, None])]
+    )
 
 
 def test_out_reuses_buffers(store_path):
@@ -245,14 +248,20 @@ def test_schema_errors(tmp_path):
     good = episode(0, 0, 4)
     with StoreWriter(tmp_path / "s", FEATURES, fsync=False) as w:
         cases = [
-            ({**good, "action": good["action"].astype(np.float32)}, ".action..*float32.*expected float64"),
+            (
+                {**good, "action": good["action"].astype(np.float32)},
+                ".action..*float32.*expected float64",
+            ),
             ({**good, "action": good["action"][:, :1]}, ".action..*\\[4, 1\\].*\\[T, 2\\]"),
             ({k: v for k, v in good.items() if k != "done"}, ".done..*missing"),
             ({**good, "reward": np.zeros(4)}, ".reward..*not in the store's schema"),
             ({k: v[:0] for k, v in good.items()}, "0 frames"),
             ({**good, "done": good["done"][:3]}, "3 frames.*4"),
             ({**good, "observation.image": good["observation.image"].astype(np.int64)}, "int64"),
-            ({**good, "action": np.array([[0, 1], [2, np.nan], [0, 0], [1, 1]])}, "NaN at frame 1, element 1.*allow_nan"),
+            (
+                {**good, "action": np.array([[0, 1], [2, np.nan], [0, 0], [1, 1]])},
+                "NaN at frame 1, element 1.*allow_nan",
+            ),
             ({**good, "action": np.full((4, 2), "x")}, "dtype"),
         ]
         for data, pattern in cases:
@@ -266,7 +275,9 @@ def test_schema_errors(tmp_path):
         with pytest.raises(SchemaError, match="episode 1"):
             w.add_episode("pick", {**good, "done": good["done"][:2]})
     s = Store.open(tmp_path / "s")
-    np.testing.assert_array_equal(s.gather([0, 1, 2, 3])["observation.image"], good["observation.image"])
+    np.testing.assert_array_equal(
+        s.gather([0, 1, 2, 3])["observation.image"], good["observation.image"]
+    )
     with pytest.raises(SchemaError, match="video"):
         StoreWriter(tmp_path / "v", {"cam": {"dtype": "video", "shape": [3]}})
     with pytest.raises(SchemaError, match="> 0"):
@@ -278,7 +289,9 @@ def test_schema_errors(tmp_path):
 
 def test_allow_nan(tmp_path):
     x = np.array([[np.nan], [np.inf], [1.0]], np.float16)
-    with StoreWriter(tmp_path / "s", {"x": {"dtype": "float16", "shape": [1]}}, allow_nan=True, fsync=False) as w:
+    with StoreWriter(
+        tmp_path / "s", {"x": {"dtype": "float16", "shape": [1]}}, allow_nan=True, fsync=False
+    ) as w:
         w.add_episode("t", {"x": x})
     got = Store.open(tmp_path / "s").gather([0, 1, 2])["x"]
     assert np.isnan(got[0, 0]) and np.isinf(got[1, 0]) and got[2, 0] == 1
@@ -462,7 +475,9 @@ def test_fork_safety(tmp_path):
         """
     )
     # A hang (child waiting on threads that do not exist) shows up as a timeout.
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=_env(), timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=_env(), timeout=60
+    )
     assert r.returncode == 0, r.stdout + r.stderr
 
 

@@ -6,7 +6,6 @@ import json
 
 import numpy as np
 import pytest
-
 from tempsample_rs.cli import main
 from tempsample_rs.store import StoreWriter
 
@@ -14,12 +13,18 @@ from tempsample_rs.store import StoreWriter
 @pytest.fixture()
 def store(tmp_path):
     path = tmp_path / "s"
-    spec = {"observation.state": {"dtype": "float32", "shape": [7]}, "action": {"dtype": "int16", "shape": [2]}}
+    spec = {
+        "observation.state": {"dtype": "float32", "shape": [7]},
+        "action": {"dtype": "int16", "shape": [2]},
+    }
     with StoreWriter(path, spec, shard_bytes=2000, fsync=False) as w:
-        for e, (task, n) in enumerate([("pick", 40), ("place", 10), ("pick", 20), ("push", 5)]):
+        for task, n in [("pick", 40), ("place", 10), ("pick", 20), ("push", 5)]:
             w.add_episode(
                 task,
-                {"observation.state": np.zeros((n, 7), np.float32), "action": np.zeros((n, 2), np.int16)},
+                {
+                    "observation.state": np.zeros((n, 7), np.float32),
+                    "action": np.zeros((n, 2), np.int16),
+                },
                 instruction=f"{task} the cube" if task != "push" else None,
             )
     return path
@@ -29,8 +34,14 @@ def test_inspect_table(store, capsys):
     assert main(["inspect", str(store)]) == 0
     out = capsys.readouterr().out
     assert "frames   75" in out and "episodes 4" in out and "tasks 3" in out
-    lines = {line.split()[1]: line for line in out.splitlines() if line.strip().startswith(("0 ", "1 ", "2 "))}
-    assert "2" in lines["pick"].split() and "60" in lines["pick"].split() and "80.00%" in lines["pick"]
+    lines = {
+        line.split()[1]: line
+        for line in out.splitlines()
+        if line.strip().startswith(("0 ", "1 ", "2 "))
+    }
+    assert (
+        "2" in lines["pick"].split() and "60" in lines["pick"].split() and "80.00%" in lines["pick"]
+    )
     assert "pick the cube" in lines["pick"]
     assert "13.33%" in lines["place"] and "6.67%" in lines["push"]
     assert "imbalance (max/min frames per task): 12.00" in out

@@ -16,7 +16,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from tempsample_rs.cli import main as cli_main
 from tempsample_rs.store import StoreWriter
 
@@ -48,7 +47,8 @@ for path in sys.argv[1:]:
         print(json.dumps({"path": path, "opened": False, "error": type(exc).__name__,
                           "message": str(exc), "problems": problems}), flush=True)
     except BaseException as exc:  # a PanicException or a stray builtin error is a bug
-        print(json.dumps({"path": path, "bug": repr(exc), "tb": traceback.format_exc()}), flush=True)
+        bug = {"path": path, "bug": repr(exc), "tb": traceback.format_exc()}
+        print(json.dumps(bug), flush=True)
         sys.exit(4)
 """
 
@@ -219,7 +219,9 @@ def test_targeted_damage(pristine, tmp_path):
     failed("lies_shard_frames", "StoreCorruptError")
     failed("lies_shape", "StoreCorruptError", "pix", "manifest says [10, 6]")
     failed("lies_dtype", "StoreCorruptError", "pix", "I8")
-    failed("table_outside_shard", "StoreCorruptError", "episodes.bin", "episode 0", "points at rows")
+    failed(
+        "table_outside_shard", "StoreCorruptError", "episodes.bin", "episode 0", "points at rows"
+    )
     failed("table_magic", "StoreCorruptError", "magic")
     failed("table_entry_flip", "StoreCorruptError", "episode 1")
     failed("wrong_version", "StoreFormatError", "version", "2")
@@ -249,7 +251,9 @@ def _mutate(rng: random.Random, root: Path) -> str:
         target.write_bytes(bytes(data[:n]))
         return f"truncate {rel} to {n}"
     if kind == "append":
-        target.write_bytes(bytes(data) + bytes(rng.randrange(256) for _ in range(rng.randint(1, 16))))
+        target.write_bytes(
+            bytes(data) + bytes(rng.randrange(256) for _ in range(rng.randint(1, 16)))
+        )
         return f"append to {rel}"
     span = min(len(data), 120) if kind == "flip_header" else len(data)
     spots = [rng.randrange(span) for _ in range(rng.randint(1, 4))]

@@ -9,11 +9,12 @@ from pathlib import Path
 import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
 from tempsample_rs.store import Store, StoreWriter
 
-DTYPES = ["float16", "float32", "float64", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32",
-          "uint64", "bool"]  # fmt: skip
+DTYPES = [
+    *("float16", "float32", "float64", "int8", "int16", "int32", "int64"),
+    *("uint8", "uint16", "uint32", "uint64", "bool"),
+]
 
 
 def random_array(rng: np.random.Generator, dtype: str, shape: tuple) -> np.ndarray:
@@ -53,7 +54,9 @@ def test_gather_matches_numpy_reference(spec, data):
         episodes = []
         with StoreWriter(tmp / "s", features, shard_bytes=shard_bytes, fsync=False) as w:
             for n, task in zip(lengths, tasks):
-                ep = {k: random_array(rng, f["dtype"], (n, *f["shape"])) for k, f in features.items()}
+                ep = {
+                    k: random_array(rng, f["dtype"], (n, *f["shape"])) for k, f in features.items()
+                }
                 w.add_episode(f"task{task}", ep)
                 episodes.append(ep)
         store = Store.open(tmp / "s")
@@ -61,7 +64,9 @@ def test_gather_matches_numpy_reference(spec, data):
         flat = {k: np.concatenate([e[k] for e in episodes]) for k in features}
         starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
         ends = starts + np.array(lengths) - 1
-        idx = np.array(data.draw(st.lists(st.integers(0, total - 1), min_size=0, max_size=20)), dtype=np.int64)
+        idx = np.array(
+            data.draw(st.lists(st.integers(0, total - 1), min_size=0, max_size=20)), dtype=np.int64
+        )
         threads = data.draw(st.sampled_from([1, 2]))
         got = store.gather(idx, deltas=deltas, threads=threads)
 

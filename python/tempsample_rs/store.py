@@ -80,7 +80,9 @@ def _normalize_features(features: Any) -> Dict[str, Dict[str, Any]]:
         if not isinstance(name, str):
             raise SchemaError(f"feature names must be strings, got {name!r}")
         if not isinstance(spec, Mapping):
-            raise SchemaError(f"feature {name!r}: expected {{'dtype': ..., 'shape': [...]}}, got {spec!r}")
+            raise SchemaError(
+                f"feature {name!r}: expected {{'dtype': ..., 'shape': [...]}}, got {spec!r}"
+            )
         entry = dict(spec)
         dtype = entry.get("dtype")
         if isinstance(dtype, (type, np.dtype)):
@@ -153,7 +155,9 @@ class StoreWriter:
             bool(allow_empty),
             bool(fsync),
         )
-        self._dtypes = {n: np.dtype(s["dtype"]).newbyteorder("<") for n, s in self._features.items()}
+        self._dtypes = {
+            n: np.dtype(s["dtype"]).newbyteorder("<") for n, s in self._features.items()
+        }
         self._done = False
 
     @property
@@ -195,7 +199,9 @@ class StoreWriter:
         if instruction is not None and not isinstance(instruction, str):
             raise InvalidArgumentError(f"instruction must be a str or None, got {instruction!r}")
         if not isinstance(data, Mapping):
-            raise InvalidArgumentError(f"data must be a dict of feature name -> array, got {type(data)}")
+            raise InvalidArgumentError(
+                f"data must be a dict of feature name -> array, got {type(data)}"
+            )
         episode = self.num_episodes
         items: List[Tuple[str, str, List[int], np.ndarray]] = []
         for name, value in data.items():
@@ -373,7 +379,10 @@ class Store:
     @property
     def features(self) -> Dict[str, Dict[str, Any]]:
         """Feature schema: name -> ``{"dtype": str, "shape": [..]}``."""
-        return {n: {"dtype": s["dtype"], "shape": list(s["shape"])} for n, s in self._feature_specs.items()}
+        return {
+            n: {"dtype": s["dtype"], "shape": list(s["shape"])}
+            for n, s in self._feature_specs.items()
+        }
 
     def __len__(self) -> int:
         return self.num_frames
@@ -485,10 +494,13 @@ class Store:
         for name, values in deltas.items():
             if name not in self._feature_specs:
                 raise UnknownFeatureError(
-                    f"deltas: unknown feature {name!r}; the store has: {', '.join(self._feature_specs)}"
+                    f"deltas: unknown feature {name!r}; "
+                    f"the store has: {', '.join(self._feature_specs)}"
                 )
             if explicit and name not in names:
-                raise InvalidArgumentError(f"deltas given for {name!r}, which is not in features={names}")
+                raise InvalidArgumentError(
+                    f"deltas given for {name!r}, which is not in features={names}"
+                )
             arr = np.asarray(values if isinstance(values, np.ndarray) else list(values))
             if arr.ndim != 1 or arr.size == 0:
                 raise InvalidArgumentError(
@@ -496,7 +508,8 @@ class Store:
                 )
             if arr.dtype.kind not in "iu":
                 raise InvalidArgumentError(
-                    f"deltas[{name!r}] must be ints (frame offsets), got dtype {arr.dtype}: {values!r}"
+                    f"deltas[{name!r}] must be ints (frame offsets), "
+                    f"got dtype {arr.dtype}: {values!r}"
                 )
             if arr.dtype.kind == "u" and int(arr.max()) > _INT64_MAX:
                 raise InvalidArgumentError(f"deltas[{name!r}] holds an offset beyond int64")
@@ -504,7 +517,9 @@ class Store:
         return out
 
     @staticmethod
-    def _buffer(reuse: Dict[str, np.ndarray], key: str, shape: Tuple[int, ...], dtype: np.dtype) -> np.ndarray:
+    def _buffer(
+        reuse: Dict[str, np.ndarray], key: str, shape: Tuple[int, ...], dtype: np.dtype
+    ) -> np.ndarray:
         given = reuse.pop(key, None)
         if given is None:
             return np.empty(shape, dtype=dtype)
@@ -512,7 +527,8 @@ class Store:
             raise InvalidArgumentError(f"out[{key!r}] must be a numpy array, got {type(given)}")
         if given.shape != shape or given.dtype != dtype:
             raise InvalidArgumentError(
-                f"out[{key!r}] is {given.dtype}{list(given.shape)}, this gather needs {dtype}{list(shape)}"
+                f"out[{key!r}] is {given.dtype}{list(given.shape)}, "
+                f"this gather needs {dtype}{list(shape)}"
             )
         if not given.flags.c_contiguous or not given.flags.writeable:
             raise InvalidArgumentError(f"out[{key!r}] must be C-contiguous and writeable")

@@ -198,7 +198,7 @@ fn parallel_gather_matches_serial() {
     for e in 0..40u64 {
         let len = 10 + e % 7;
         let bytes: Vec<u8> = (0..len * 4096)
-            .map(|i| (i as u64 * 31 + e * 7 + i as u64 / 4096) as u8)
+            .map(|i| (i * 31 + e * 7 + i / 4096) as u8)
             .collect();
         w.add_episode(
             "t",

@@ -58,6 +58,8 @@ pub struct StoreWriterCore {
 
 #[pymethods]
 impl StoreWriterCore {
+    // One argument per Python keyword; a struct would only move the list elsewhere.
+    #[allow(clippy::too_many_arguments)]
     #[new]
     #[pyo3(signature = (path, features_json, shard_bytes, allow_nan, overwrite, allow_empty, fsync))]
     fn new(

@@ -53,7 +53,10 @@ def summarize(path: str) -> Dict[str, Any]:
         "tasks": rows,
         "imbalance_ratio": imbalance,
         "features": {
-            name: {**spec, "row_bytes": int(np.dtype(spec["dtype"]).itemsize * int(np.prod(spec["shape"])))}
+            name: {
+                **spec,
+                "row_bytes": int(np.dtype(spec["dtype"]).itemsize * int(np.prod(spec["shape"]))),
+            }
             for name, spec in store.features.items()
         },
         "shards": [
@@ -67,14 +70,17 @@ def _print(info: Dict[str, Any], all_shards: bool) -> None:
     print(f"store    {info['path']}  ({info['format']} v{info['version']})")
     print(
         f"frames   {info['num_frames']:,}   episodes {info['num_episodes']:,}   "
-        f"tasks {info['num_tasks']}   shards {info['num_shards']}   size {_bytes(info['num_bytes'])}"
+        f"tasks {info['num_tasks']}   shards {info['num_shards']}   "
+        f"size {_bytes(info['num_bytes'])}"
     )
     print("\ntasks")
     width = max([4] + [len(t["name"]) for t in info["tasks"]])
-    print(f"  {'idx':>4}  {'name':<{width}}  {'episodes':>9}  {'frames':>12}  {'share':>7}  instruction")
+    head = f"  {'idx':>4}  {'name':<{width}}  {'episodes':>9}  {'frames':>12}  {'share':>7}"
+    print(f"{head}  instruction")
     for t in info["tasks"]:
         print(
-            f"  {t['task_index']:>4}  {t['name']:<{width}}  {t['episodes']:>9,}  {t['frames']:>12,}  "
+            f"  {t['task_index']:>4}  {t['name']:<{width}}  {t['episodes']:>9,}  "
+            f"{t['frames']:>12,}  "
             f"{100 * t['share']:>6.2f}%  {t['instruction'] or ''}"
         )
     ratio = info["imbalance_ratio"]
@@ -82,7 +88,9 @@ def _print(info: Dict[str, Any], all_shards: bool) -> None:
     print("\nfeatures")
     width = max(len(n) for n in info["features"])
     for name, f in info["features"].items():
-        print(f"  {name:<{width}}  {f['dtype']:<8} {str(f['shape']):<14} {f['row_bytes']:>8} B/frame")
+        print(
+            f"  {name:<{width}}  {f['dtype']:<8} {str(f['shape']):<14} {f['row_bytes']:>8} B/frame"
+        )
     print("\nshards")
     shards = info["shards"]
     shown = shards if all_shards or len(shards) <= 8 else shards[:4] + shards[-2:]

@@ -10,8 +10,8 @@ use super::error::{Result, StoreError};
 use rayon::prelude::*;
 
 use super::fsutil::hash_file;
+use super::manifest::{Manifest, Schema, ShardEntry, LOCK_FILE, MANIFEST_FILE, SHARDS_DIR};
 use super::pool;
-use super::manifest::{Manifest, ShardEntry, Schema, LOCK_FILE, MANIFEST_FILE, SHARDS_DIR};
 use super::safetensors::{check_header, header_len};
 use super::table::{self, Episode};
 
@@ -159,7 +159,13 @@ impl Store {
 
         let open_one = |entry: &ShardEntry| {
             let path = root.join(&entry.file);
-            let opened = open_shard(&path, &manifest.features, entry.num_frames, entry.num_bytes, advice);
+            let opened = open_shard(
+                &path,
+                &manifest.features,
+                entry.num_frames,
+                entry.num_bytes,
+                advice,
+            );
             (path, opened)
         };
         // Opening is a handful of syscalls per shard; with thousands of shards doing them on
