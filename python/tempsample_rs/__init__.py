@@ -8,10 +8,13 @@ from tempsample_rs._core import IndexSampler, Schedule, TaskMixture, __version__
 from tempsample_rs.errors import *  # noqa: F401,F403
 from tempsample_rs.errors import __all__ as _error_names
 from tempsample_rs.mixtures import task_sizes
+from tempsample_rs.store import Store, StoreWriter
 
 __all__ = [
     "IndexSampler",
     "Schedule",
+    "Store",
+    "StoreWriter",
     "TaskMixture",
     "__version__",
     "rank_slice",
