@@ -1,0 +1,494 @@
+"""torch integration: a resumable, elastic IterableDataset and a drop-in Sampler.
+
+``TemperatureSampledDataset`` yields whole batches gathered from a store; the stream of samples
+is the engine's global stream, split over torch.distributed ranks (contiguous slices of each
+global batch) and DataLoader workers (round-robin over batches), so what a rank receives does
+not depend on ``num_workers`` and the union over ranks is the single-process stream.
+
+``TemperatureSampler`` / ``TemperatureBatchSampler`` give the same deterministic, rank-aware,
+resumable order over any map-style dataset (LeRobotDataset, your own) from per-frame
+``episode_index`` and ``task_index`` arrays: a one-line replacement for
+``WeightedRandomSampler`` without its 2^24-category limit.
+
+Importing this module imports torch; ``import tempsample_rs`` alone does not.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any, Dict, Iterator, List, Mapping, Optional, Sequence, Union
+
+import numpy as np
+import torch
+from torch.utils.data import IterableDataset, Sampler, get_worker_info
+
+from tempsample_rs._core import IndexSampler, Schedule, TaskMixture, rank_slice
+from tempsample_rs.errors import InvalidArgumentError, ResumeStateError
+from tempsample_rs.mixtures import task_sizes
+from tempsample_rs.store import Store
+
+__all__ = [
+    "STATE_VERSION",
+    "TemperatureSampledDataset",
+    "TemperatureSampler",
+    "TemperatureBatchSampler",
+    "resolve_mixture",
+    "save_state",
+    "load_state",
+]
+
+#: Version of the dicts returned by ``state_dict()``.
+STATE_VERSION = 1
+
+#: Schedule segments over training (DESIGN.md), unless training has fewer batches.
+DEFAULT_SEGMENTS = 1000
+
+MixtureLike = Union[TaskMixture, Schedule, str, float, int]
+
+
+def resolve_mixture(mixture: MixtureLike, sizes: np.ndarray) -> TaskMixture:
+    """A TaskMixture as given, or temperature sampling over ``sizes`` for a tau / schedule."""
+    if isinstance(mixture, TaskMixture):
+        if mixture.num_tasks != len(sizes):
+            raise InvalidArgumentError(
+                f"the mixture has {mixture.num_tasks} tasks but the data has {len(sizes)}"
+            )
+        return mixture
+    if isinstance(mixture, (Schedule, str, float, int)) and not isinstance(mixture, bool):
+        return TaskMixture.temperature(sizes, mixture)
+    raise InvalidArgumentError(
+        "mixture must be a TaskMixture, a Schedule, a temperature or a spec like 'cosine:1:5', "
+        f"got {type(mixture).__name__}"
+    )
+
+
+def _rank_and_world(rank: Optional[int], world_size: Optional[int]) -> "tuple[int, int]":
+    dist = torch.distributed
+    live = dist.is_available() and dist.is_initialized()
+    if rank is None:
+        rank = dist.get_rank() if live else 0
+    if world_size is None:
+        world_size = dist.get_world_size() if live else 1
+    if world_size < 1 or not 0 <= rank < world_size:
+        raise InvalidArgumentError(f"rank {rank} is not in [0, world_size = {world_size})")
+    return int(rank), int(world_size)
+
+
+def _positive_int(value: Any, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise InvalidArgumentError(f"{name} must be an integer >= 1, got {value!r}")
+    return int(value)
+
+
+def _digest(parts: Mapping[str, Any]) -> str:
+    text = json.dumps(parts, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:32]
+
+
+def _check_state(state: Any, config: Dict[str, Any], kind: str) -> Dict[str, Any]:
+    """Validates a state dict against this object's configuration; names what differs."""
+    if not isinstance(state, Mapping):
+        raise ResumeStateError(f"{kind} state must be a dict, got {type(state).__name__}")
+    if state.get("version") != STATE_VERSION:
+        raise ResumeStateError(
+            f"{kind} state has version {state.get('version')!r}; this library reads "
+            f"version {STATE_VERSION}"
+        )
+    theirs = state.get("config")
+    if not isinstance(theirs, Mapping):
+        raise ResumeStateError(f"{kind} state has no 'config' section")
+    differ = [
+        f"{key}: saved {theirs.get(key)!r}, now {value!r}"
+        for key, value in config.items()
+        if theirs.get(key) != value
+    ]
+    if differ:
+        raise ResumeStateError(
+            f"{kind} state was saved for a different configuration, so resuming would continue "
+            "a different sample stream; differing fields: " + "; ".join(differ)
+        )
+    return dict(state)
+
+
+def _cursors_for(sampler: IndexSampler, position: int) -> Optional[List[int]]:
+    # With replacement every sample is computed on its own: nothing to carry over.
+    return None if sampler.replacement else sampler.cursors(position)
+
+
+def _install_cursors(sampler: IndexSampler, state: Mapping[str, Any], position: int) -> None:
+    cursors = state.get("cursors")
+    if cursors is None or sampler.replacement:
+        return
+    if state.get("position") != position:
+        raise ResumeStateError(
+            f"state cursors are for sample {state.get('position')!r}, expected {position}"
+        )
+    try:
+        sampler.set_cursors(position, cursors)
+    except ValueError as exc:
+        raise ResumeStateError(f"state cursors do not fit this sampler: {exc}") from exc
+
+
+class TemperatureSampledDataset(IterableDataset):
+    """Batches of a store, temperature-sampled, for ``DataLoader(ds, batch_size=None)``.
+
+    Args:
+        store: A :class:`~tempsample_rs.Store` or a path to one.
+        mixture: A ``TaskMixture`` over the store's tasks, or a temperature / ``Schedule`` /
+            spec string such as ``"cosine:1:5"`` (temperature sampling over task sizes).
+        batch_size: Samples per batch on each rank; the global batch is
+            ``batch_size * world_size``.
+        total_steps: Length of training in batches; schedule progress is step / total_steps.
+        seed: Seed of the sample stream.
+        deltas: Per-feature relative frame offsets, e.g. ``{"observation.state": [-1, 0],
+            "action": range(16)}``: windows ``[B, T, ...]`` with ``<feature>_is_pad`` masks.
+        features: Features to load (default all).
+        replacement: Draw frames within a task with replacement (default: a fresh permutation
+            of the task's frames per task epoch).
+        rank, world_size: Default to torch.distributed's when it is initialised, else 0 and 1.
+        size_unit: Task sizes for a tau/schedule mixture: ``"frames"`` or ``"episodes"``.
+        gather_threads: Copy threads per gather (default 1 inside DataLoader workers, else
+            the store's default).
+
+    Each batch is a dict of tensors: the features (and windows), ``*_is_pad``, ``index``,
+    ``episode_index``, ``frame_index``, ``task_index`` (int64 ``[B]``) and ``step`` (0-d).
+    ``len(ds)`` is the number of batches this rank yields from the current start step.
+    """
+
+    def __init__(
+        self,
+        store: Union[Store, str, os.PathLike],
+        mixture: MixtureLike,
+        batch_size: int,
+        total_steps: int,
+        seed: int = 0,
+        deltas: Optional[Mapping[str, Sequence[int]]] = None,
+        features: Optional[Sequence[str]] = None,
+        replacement: bool = False,
+        rank: Optional[int] = None,
+        world_size: Optional[int] = None,
+        size_unit: str = "frames",
+        gather_threads: Optional[int] = None,
+    ) -> None:
+        super().__init__()
+        self.store = store if isinstance(store, Store) else Store.open(store)
+        self.batch_size = _positive_int(batch_size, "batch_size")
+        self.total_steps = _positive_int(total_steps, "total_steps")
+        self.rank, self.world_size = _rank_and_world(rank, world_size)
+        self.global_batch_size = self.batch_size * self.world_size
+        self.deltas = None if deltas is None else {k: list(v) for k, v in deltas.items()}
+        self.features = None if features is None else list(features)
+        self.gather_threads = gather_threads
+        sizes = task_sizes(
+            self.store.episode_lengths, self.store.episode_tasks, size_unit, self.store.num_tasks
+        )
+        self.mixture = resolve_mixture(mixture, sizes)
+        steps_per_segment = max(1, math.ceil(self.total_steps / DEFAULT_SEGMENTS))
+        self.sampler = IndexSampler(
+            self.store.episode_lengths,
+            self.store.episode_tasks,
+            self.mixture,
+            self.total_steps * self.global_batch_size,
+            seed=seed,
+            replacement=replacement,
+            segment_size=steps_per_segment * self.global_batch_size,
+            num_tasks=self.store.num_tasks,
+        )
+        self.seed = seed
+        manifest = self.store.manifest
+        # Everything the global stream depends on; the world size is deliberately absent so
+        # that a checkpoint resumes on another number of ranks (elastic).
+        self._config = {
+            "store": _digest({"shards": manifest["shards"], "episodes": manifest["episodes"]}),
+            "sampler": self.sampler.fingerprint,
+            "mixture": self.mixture.describe()[:200],
+            "seed": int(seed),
+            "replacement": bool(replacement),
+            "total_steps": self.total_steps,
+            "global_batch_size": self.global_batch_size,
+        }
+        self._start_step = 0
+        self._next_step = 0
+        self._worker_resume: Optional[Dict[str, int]] = None
+
+    # -- stream --------------------------------------------------------------------------
+
+    @property
+    def fingerprint(self) -> str:
+        """A digest of everything the sample stream depends on."""
+        return _digest(self._config)
+
+    def __len__(self) -> int:
+        return max(0, self.total_steps - self._start_step)
+
+    def _steps(self) -> range:
+        info = get_worker_info()
+        if info is None:
+            return range(self._start_step, self.total_steps)
+        resume = self._worker_resume
+        if resume and resume["id"] == info.id and resume["num_workers"] == info.num_workers:
+            return range(resume["next_step"], self.total_steps, info.num_workers)
+        return range(self._start_step + info.id, self.total_steps, info.num_workers)
+
+    def sample_indices(self, step: int) -> Dict[str, np.ndarray]:
+        """This rank's part of global batch ``step``: task/episode/frame/global index arrays."""
+        start, count = rank_slice(step, self.global_batch_size, self.world_size, self.rank)
+        return self.sampler.sample(start, count)
+
+    def batch_arrays(self, step: int) -> Dict[str, np.ndarray]:
+        """Batch ``step`` of this rank as numpy arrays (random access; no iterator state)."""
+        drawn = self.sample_indices(step)
+        threads = self.gather_threads
+        if threads is None and get_worker_info() is not None:
+            threads = 1  # workers already run in parallel; don't oversubscribe the cores
+        return self.store.gather(
+            drawn["index"],
+            deltas=self.deltas,
+            features=self.features,
+            episode_index=drawn["episode_index"],
+            threads=threads,
+        )
+
+    def __iter__(self) -> Iterator[Dict[str, torch.Tensor]]:
+        for step in self._steps():
+            batch = {k: torch.from_numpy(v) for k, v in self.batch_arrays(step).items()}
+            batch["step"] = torch.tensor(step, dtype=torch.int64)
+            # Set before yielding: once the consumer holds batch `step`, it has step + 1.
+            self._next_step = step + 1
+            info = get_worker_info()
+            if info is not None:
+                self._worker_resume = {
+                    "id": info.id,
+                    "num_workers": info.num_workers,
+                    "next_step": step + info.num_workers,
+                }
+            yield batch
+
+    # -- resume ----------------------------------------------------------------------------
+
+    def state_dict(self, step: Optional[int] = None) -> Dict[str, Any]:
+        """A small JSON-able state that resumes at batch ``step``.
+
+        ``step`` defaults to the number of batches this process's iterator has handed out
+        (exact for ``num_workers=0`` and inside workers, which is where torchdata's
+        ``StatefulDataLoader`` calls it). With a plain DataLoader and workers, pass the number
+        of batches the training loop has received (``int(batch["step"]) + 1``).
+        """
+        if step is None:
+            step = max(self._next_step, self._start_step)
+        if isinstance(step, bool) or not isinstance(step, (int, np.integer)) or step < 0:
+            raise InvalidArgumentError(f"step must be an integer >= 0, got {step!r}")
+        step = int(step)
+        position = step * self.global_batch_size
+        state: Dict[str, Any] = {
+            "version": STATE_VERSION,
+            "step": step,
+            "position": position,
+            "cursors": _cursors_for(self.sampler, position),
+            "config": dict(self._config),
+        }
+        info = get_worker_info()
+        if info is not None and self._worker_resume is not None:
+            state["worker"] = dict(self._worker_resume)
+        return state
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Resumes at ``state["step"]`` (on any world size and number of workers with the same
+        global batch). Raises ResumeStateError for a state of another configuration."""
+        state = _check_state(state, self._config, "dataset")
+        step = state.get("step")
+        if not isinstance(step, int) or not 0 <= step <= self.total_steps:
+            raise ResumeStateError(f"state step {step!r} is not in [0, {self.total_steps}]")
+        _install_cursors(self.sampler, state, step * self.global_batch_size)
+        self._start_step = step
+        self._next_step = step
+        worker = state.get("worker")
+        info = get_worker_info()
+        self._worker_resume = dict(worker) if (worker and info is not None) else None
+
+    def __repr__(self) -> str:
+        return (
+            f"TemperatureSampledDataset(store={str(self.store.path)!r}, mixture={self.mixture!r}, "
+            f"batch_size={self.batch_size}, total_steps={self.total_steps}, rank={self.rank}, "
+            f"world_size={self.world_size}, start_step={self._start_step})"
+        )
+
+
+class TemperatureSampler(Sampler[int]):
+    """Temperature-sampled frame indices for a map-style dataset.
+
+    Args:
+        episode_index: Episode of each frame of the dataset (length ``len(dataset)``); frames
+            of an episode need not be contiguous.
+        task_index: Task of each frame (constant within an episode).
+        mixture: A ``TaskMixture`` or a temperature / ``Schedule`` / spec like ``"cosine:1:5"``.
+        num_samples: Indices this rank yields per epoch (as ``WeightedRandomSampler``).
+        seed, replacement: As for the dataset.
+        rank, world_size: Default to torch.distributed's when initialised, else 0 and 1.
+        batch_size: The DataLoader's per-rank batch size; ranks take contiguous slices of each
+            global batch of ``batch_size * world_size`` samples.
+        num_epochs: Epochs the schedule spans (progress runs over all of them).
+        size_unit: ``"frames"`` or ``"episodes"`` for tau/schedule mixtures.
+    """
+
+    def __init__(
+        self,
+        episode_index: Any,
+        task_index: Any,
+        mixture: MixtureLike,
+        num_samples: int,
+        seed: int = 0,
+        replacement: bool = False,
+        rank: Optional[int] = None,
+        world_size: Optional[int] = None,
+        batch_size: int = 1,
+        num_epochs: int = 1,
+        size_unit: str = "frames",
+    ) -> None:
+        ep = np.asarray(episode_index)
+        tk = np.asarray(task_index)
+        if ep.ndim != 1 or tk.shape != ep.shape or ep.size == 0:
+            raise InvalidArgumentError(
+                f"episode_index {ep.shape} and task_index {tk.shape} must be non-empty, 1-D and "
+                "of equal length (one entry per frame)"
+            )
+        for name, arr in (("episode_index", ep), ("task_index", tk)):
+            if arr.dtype.kind not in "iu":
+                raise InvalidArgumentError(f"{name} must be integers, got dtype {arr.dtype}")
+        if tk.min() < 0:
+            raise InvalidArgumentError(f"task_index holds {tk.min()}; task ids are >= 0")
+        order = np.argsort(ep, kind="stable")
+        contiguous = bool(np.all(order == np.arange(len(ep))))
+        ep_sorted = ep[order]
+        tk_sorted = tk[order]
+        starts = np.flatnonzero(np.concatenate([[True], ep_sorted[1:] != ep_sorted[:-1]]))
+        lengths = np.diff(np.concatenate([starts, [len(ep)]]))
+        episode_tasks = tk_sorted[starts]
+        per_frame = np.repeat(episode_tasks, lengths)
+        bad = np.flatnonzero(per_frame != tk_sorted)
+        if bad.size:
+            frame = int(order[bad[0]])
+            raise InvalidArgumentError(
+                f"frame {frame} of episode {int(ep[frame])} has task {int(tk[frame])}, but the "
+                f"episode's first frame has task {int(per_frame[bad[0]])}; one task per episode"
+            )
+        # The engine numbers frames episode by episode; map back to dataset indices.
+        self._order = None if contiguous else order.astype(np.int64)
+        self.num_samples = _positive_int(num_samples, "num_samples")
+        self.batch_size = _positive_int(batch_size, "batch_size")
+        self.num_epochs = _positive_int(num_epochs, "num_epochs")
+        self.rank, self.world_size = _rank_and_world(rank, world_size)
+        self.global_batch_size = self.batch_size * self.world_size
+        self.steps_per_epoch = math.ceil(self.num_samples / self.batch_size)
+        num_tasks = int(tk.max()) + 1
+        sizes = task_sizes(lengths, episode_tasks, size_unit, num_tasks)
+        self.mixture = resolve_mixture(mixture, sizes)
+        total_steps = self.steps_per_epoch * self.num_epochs
+        self.sampler = IndexSampler(
+            lengths,
+            episode_tasks,
+            self.mixture,
+            total_steps * self.global_batch_size,
+            seed=seed,
+            replacement=replacement,
+            segment_size=max(1, math.ceil(total_steps / DEFAULT_SEGMENTS)) * self.global_batch_size,
+            num_tasks=num_tasks,
+        )
+        self._config = {
+            "sampler": self.sampler.fingerprint,
+            "order": _digest({"order": None if contiguous else order[:1000].tolist()}),
+            "seed": int(seed),
+            "num_samples": self.num_samples,
+            "global_batch_size": self.global_batch_size,
+            "num_epochs": self.num_epochs,
+        }
+        self.epoch = 0
+        self._start = 0  # samples of this epoch already consumed (resume point)
+        self._yielded = 0
+
+    def __len__(self) -> int:
+        return self.num_samples
+
+    def set_epoch(self, epoch: int) -> None:
+        """Selects the epoch's part of the stream (epochs continue the same global stream)."""
+        if isinstance(epoch, bool) or not isinstance(epoch, (int, np.integer)) or epoch < 0:
+            raise InvalidArgumentError(f"epoch must be an integer >= 0, got {epoch!r}")
+        if epoch != self.epoch:
+            self._start = 0
+        self.epoch = int(epoch)
+
+    def batches(self) -> Iterator[np.ndarray]:
+        """Index arrays, one per step, of this rank for the rest of the current epoch."""
+        first_step, skip = divmod(self._start, self.batch_size)
+        base = self.epoch * self.steps_per_epoch
+        for j in range(first_step, self.steps_per_epoch):
+            start, count = rank_slice(base + j, self.global_batch_size, self.world_size, self.rank)
+            count = min(count, self.num_samples - j * self.batch_size)
+            idx = self.sampler.sample(start, count)["index"]
+            if self._order is not None:
+                idx = self._order[idx]
+            if skip:
+                idx, skip = idx[skip:], 0
+            yield idx
+
+    def __iter__(self) -> Iterator[int]:
+        self._yielded = self._start
+        for idx in self.batches():
+            for i in idx.tolist():
+                self._yielded += 1
+                yield i
+
+    def state_dict(self, consumed: Optional[int] = None) -> Dict[str, Any]:
+        """State resuming after ``consumed`` samples of the current epoch (default: the
+        number this iterator has yielded, exact with ``num_workers=0``)."""
+        done = self._yielded if consumed is None else int(consumed)
+        return {
+            "version": STATE_VERSION,
+            "epoch": self.epoch,
+            "consumed": done,
+            "config": dict(self._config),
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        state = _check_state(state, self._config, "sampler")
+        consumed, epoch = state.get("consumed"), state.get("epoch")
+        if not isinstance(consumed, int) or not 0 <= consumed <= self.num_samples:
+            raise ResumeStateError(f"state consumed {consumed!r} not in [0, {self.num_samples}]")
+        if not isinstance(epoch, int) or epoch < 0:
+            raise ResumeStateError(f"state epoch {epoch!r} is not an integer >= 0")
+        self.epoch, self._start, self._yielded = epoch, consumed, consumed
+
+
+class TemperatureBatchSampler(TemperatureSampler):
+    """The batch form of :class:`TemperatureSampler`: yields lists of ``batch_size`` indices,
+    for ``DataLoader(dataset, batch_sampler=...)`` (feeds ``dataset.__getitems__``)."""
+
+    def __len__(self) -> int:
+        return self.steps_per_epoch - self._start // self.batch_size
+
+    def __iter__(self) -> Iterator[List[int]]:  # type: ignore[override]
+        self._yielded = self._start
+        for idx in self.batches():
+            self._yielded += len(idx)
+            yield idx.tolist()
+
+
+def save_state(path: Union[str, os.PathLike], state: Mapping[str, Any]) -> None:
+    """Writes a state dict as JSON atomically (temp file, fsync, rename)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(state, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def load_state(path: Union[str, os.PathLike]) -> Dict[str, Any]:
+    """Reads a state written by :func:`save_state`."""
+    with open(path) as f:
+        return json.load(f)
