@@ -66,7 +66,7 @@ def resolve_mixture(mixture: MixtureLike, sizes: np.ndarray) -> TaskMixture:
     )
 
 
-def _rank_and_world(rank: Optional[int], world_size: Optional[int]) -> "tuple[int, int]":
+def _rank_and_world(rank: Optional[int], world_size: Optional[int]) -> tuple[int, int]:
     dist = torch.distributed
     live = dist.is_available() and dist.is_initialized()
     if rank is None:
