@@ -16,7 +16,6 @@ import os
 import time
 
 import numpy as np
-
 import tempsample_rs as ts
 
 NUM_TASKS = 10
@@ -127,8 +126,9 @@ def fmt(v):
 def report(row):
     print(
         f"frames={row['frames']:.0e} episodes={row['episodes']}: "
-        + ", ".join(f"{k}={fmt(v)}" for k, v in row.items() if k not in ("frames", "episodes"))
-        .replace("bytes_per_episode=", "bytes/ep(x1e9)="),
+        + ", ".join(
+            f"{k}={fmt(v)}" for k, v in row.items() if k not in ("frames", "episodes")
+        ).replace("bytes_per_episode=", "bytes/ep(x1e9)="),
         flush=True,
     )
 
