@@ -1,0 +1,1 @@
+"""Importers from robot log and dataset formats into tempsample stores."""
