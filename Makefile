@@ -43,6 +43,7 @@ test: setup test-rust test-python lint
 
 bench: setup
 	$(BIN)/python benchmarks/bench_sampler.py
+	$(BIN)/python benchmarks/bench_torch.py
 
 clean:
 	cargo clean
