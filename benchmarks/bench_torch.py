@@ -163,9 +163,8 @@ def main() -> None:
             for name, loader in [("a_per_item", item), ("b_getitems", batched), ("ours", ours)]:
                 results[(name, workers)] = samples_per_second(loader, args.batches)
                 print(f"workers={workers} {name}: {results[(name, workers)]:,.0f} samples/s")
-        print(
-            "\n| workers | (a) per-item + WRS | (b) __getitems__ + WRS | ours | ours/(a) | ours/(b) |"
-        )
+        head = ["workers", "(a) per-item + WRS", "(b) __getitems__ + WRS", "ours"]
+        print("\n| " + " | ".join(head + ["ours/(a)", "ours/(b)"]) + " |")
         print("|---|---|---|---|---|---|")
         for workers in [0, 2]:
             a, b, o = (results[(n, workers)] for n in ("a_per_item", "b_getitems", "ours"))
