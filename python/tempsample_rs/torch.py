@@ -268,6 +268,18 @@ class TemperatureSampledDataset(IterableDataset):
                 }
             yield batch
 
+    def sampling_report(
+        self, start_step: int = 0, end_step: Optional[int] = None
+    ) -> Dict[str, Any]:
+        """Target vs realised task shares, samples, epochs and frame coverage over global
+        batches ``[start_step, end_step)`` (default: the whole run). See
+        :func:`tempsample_rs.reporting.sampling_report`."""
+        from tempsample_rs.reporting import sampling_report
+
+        end_step = self.total_steps if end_step is None else end_step
+        g = self.global_batch_size
+        return sampling_report(self.sampler, start_step * g, end_step * g, self.store.task_names)
+
     # -- resume ----------------------------------------------------------------------------
 
     def state_dict(self, step: Optional[int] = None) -> Dict[str, Any]:

@@ -37,6 +37,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--batch-size", type=int, default=256, help="global batch (default 256)")
     p.add_argument("--max-epochs", type=float, default=4.0, help="UniMax epoch cap")
     p.add_argument("--plot", help="write a PNG of p_i(t) and epochs_i(t) here")
+    p.add_argument(
+        "--realised",
+        action="store_true",
+        help="also run the sampler and report target vs realised shares in three windows",
+    )
+    p.add_argument("--seed", type=int, default=0, help="sampler seed for --realised")
     p.set_defaults(func=run)
 
 
@@ -67,9 +73,12 @@ def run(args: argparse.Namespace) -> int:
             store.episode_lengths, store.episode_tasks, args.unit, store.num_tasks
         ).astype(np.float64)
         names = list(store.task_names)
+        table = (store.episode_lengths, store.episode_tasks)
     else:
         sizes = parse_sizes(args.sizes)
         names = args.names.split(",") if args.names else [f"task{i}" for i in range(len(sizes))]
+        # One episode per task: enough for task-level numbers.
+        table = (np.maximum(sizes, 1).astype(np.int64), np.arange(len(sizes)))
     if len(names) != len(sizes):
         raise InvalidArgumentError(f"--names has {len(names)} entries, --sizes {len(sizes)}")
     if args.steps <= 0 or args.batch_size <= 0:
@@ -81,6 +90,17 @@ def run(args: argparse.Namespace) -> int:
     print(f"policy {args.policy}{sched}; {args.steps} steps x batch {args.batch_size} = {total}")
     print("p@t: task probability at progress t; ep@t: expected epochs of the task by t\n")
     print(format_plan(result, names, sizes))
+    if args.realised:
+        from tempsample_rs._core import IndexSampler
+        from tempsample_rs.reporting import format_report, sampling_report
+
+        sampler = IndexSampler(table[0], table[1], mixture, total, seed=args.seed)
+        for lo, hi in [(0.0, 0.1), (0.45, 0.55), (0.9, 1.0)]:
+            window = (
+                int(lo * args.steps) * args.batch_size,
+                int(hi * args.steps) * args.batch_size,
+            )
+            print("\n" + format_report(sampling_report(sampler, *window, names)))
     if args.plot:
         write_plot(args.plot, sizes, names, mixture, total)
         print(f"\nplot written to {args.plot}")
