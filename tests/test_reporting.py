@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 import tempsample_rs as ts
 from tempsample_rs.cli import main
 from tempsample_rs.reporting import SamplingMonitor, format_report, sampling_report
