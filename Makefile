@@ -9,12 +9,14 @@ STAMP := $(VENV)/.deps-installed
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
 
-# Third-party dependencies (torch is the large one); re-run only when pyproject changes.
+# Every dependency and extra listed in pyproject.toml (torch is the large one), read from there
+# so the list lives in one place; re-run only when pyproject changes.
+DEPS = $(shell $(BIN)/python -c "import tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['project']; \
+	print(' '.join(repr(d) for d in p['dependencies'] + sum(p['optional-dependencies'].values(), [])))")
+
 $(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q maturin "numpy>=1.23" "tqdm>=4.60" "torch>=2.1" "torchdata>=0.8" \
-		"mujoco==4.0.1" "gymnasium-robotics>=1.2" "mcap>=1.1" "mcap-ros2-support>=0.5" \
-		"pytest>=7" "hypothesis>=6" "ruff>=0.5" "mypy>=1.8" "matplotlib>=3.7" "pyarrow>=14"
+	$(BIN)/pip install -q maturin $(DEPS)
 	touch $(STAMP)
 
 # Builds the Rust extension (release) into the venv as an editable install.
