@@ -284,6 +284,7 @@ def ingest_sources(
     source_rows: List[Dict[str, Any]] = []
     episode_sources: List[Tuple[int, int]] = []
     task_source: Dict[str, int] = {}
+    instructions: Dict[str, str] = {}
     with StoreWriter(
         out,
         schema,
@@ -307,7 +308,13 @@ def ingest_sources(
                     if owner != si and namespace:  # pragma: no cover - names are distinct
                         raise IngestError(f"task {task!r} appears in two sources")
                     data = {k: ep.data[k] for k in schema}
-                    writer.add_episode(task, data, instruction=ep.instruction)
+                    # The store keeps one instruction per task: the first one given.
+                    instruction = ep.instruction
+                    if task in instructions:
+                        instruction = None
+                    elif instruction is not None:
+                        instructions[task] = instruction
+                    writer.add_episode(task, data, instruction=instruction)
                     episode_sources.append((si, int(ep.source_index)))
                     bar.update(1)
             finally:
