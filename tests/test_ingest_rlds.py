@@ -505,3 +505,40 @@ def test_crc32c_known_values():
     assert tfrecord.crc32c(b"") == 0
     big = bytes(range(256)) * 259  # multi-lane path with an odd lane count
     assert tfrecord._crc32c_numpy(big) == tfrecord._crc_update_py(0xFFFFFFFF, big) ^ 0xFFFFFFFF
+
+
+@pytest.mark.parametrize("encoding", ["bytes", "zlib"])
+def test_tensor_bytes_encoding(tmp_path, encoding):
+    import zlib
+
+    spec = json.loads(json.dumps(FEATURES_JSON))
+    steps = spec["featuresDict"]["features"]["steps"]["sequence"]["feature"]["featuresDict"]
+    depth = tensor([2], "uint16")
+    depth["tensor"]["encoding"] = encoding
+    steps["features"] = {"depth": depth, "is_first": scalar("bool")}
+    root = tmp_path / "d"
+    root.mkdir()
+    (root / "features.json").write_text(json.dumps(spec))
+    values = np.array([[1, 65535], [7, 300], [0, 2]], dtype="<u2")
+    blobs = [v.tobytes() for v in values]
+    if encoding == "zlib":
+        blobs = [zlib.compress(b) for b in blobs]
+    rec = example(
+        {"steps/depth": feature("bytes", blobs), "steps/is_first": feature("int64", [1, 0, 0])}
+    )
+    (root / "d-train.tfrecord-00000-of-00001").write_bytes(frame(rec))
+    reader = RLDSReader(root)
+    (ep,) = list(reader.episodes())
+    assert ep.data["depth"].dtype == np.uint16
+    np.testing.assert_array_equal(ep.data["depth"], values)
+    assert ep.task == "d" and ep.instruction is None
+
+
+def test_help_lists_formats(capsys):
+    with pytest.raises(SystemExit):
+        cli_main(["ingest", "--help"])
+    out = capsys.readouterr().out
+    assert "lerobot" in out and "rlds" in out
+    with pytest.raises(SystemExit):
+        cli_main(["ingest", "rlds", "--help"])
+    assert "--instruction-key" in capsys.readouterr().out
