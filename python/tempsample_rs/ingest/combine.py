@@ -186,12 +186,12 @@ def _resolve_features(
                     )
             return {k: dict(v) for k, v in first.features.items()}
         out = {}
-        for name, spec in first.features.items():
+        for name, first_spec in first.features.items():
             if all(
-                name in r.features and _spec_key(r.features[name]) == _spec_key(spec)
+                name in r.features and _spec_key(r.features[name]) == _spec_key(first_spec)
                 for r in readers[1:]
             ):
-                out[name] = dict(spec)
+                out[name] = dict(first_spec)
         if not out:
             raise IngestError(
                 "the sources share no feature with the same dtype and shape: "
@@ -201,7 +201,7 @@ def _resolve_features(
     names = [features] if isinstance(features, str) else list(features)
     out = {}
     for name in names:
-        spec = None
+        spec: Optional[Dict[str, Any]] = None
         for r in readers:
             if name not in r.features:
                 raise IngestError(

@@ -174,19 +174,19 @@ def array_from_arrow(column: Any, shape: List[int], dtype: str, where: Any) -> n
     if target.kind in "iub" and src.dtype.kind == "f":
         raise IngestError(f"{where(0)}: values are {t}, info.json declares {dtype}")
     if target.kind == "b" and src.dtype.kind != "b":
-        bad = np.flatnonzero((src != 0) & (src != 1))
-        if bad.size:
+        not_bool = np.flatnonzero((src != 0) & (src != 1))
+        if not_bool.size:
+            i = int(not_bool[0])
             raise IngestError(
-                f"{where(int(bad[0]) // max(math.prod(dims), 1))}: value {src[bad[0]]} is not "
-                "a bool (0/1)"
+                f"{where(i // max(math.prod(dims), 1))}: value {src[i]} is not a bool (0/1)"
             )
     out = src.astype(target, copy=False)
     if target.kind in "iu" and src.dtype.kind in "iub" and out.dtype != src.dtype:
-        bad = np.flatnonzero(out.astype(src.dtype) != src)
-        if bad.size:
+        lossy = np.flatnonzero(out.astype(src.dtype) != src)
+        if lossy.size:
+            i = int(lossy[0])
             raise IngestError(
-                f"{where(int(bad[0]) // max(math.prod(dims), 1))}: value {src[bad[0]]} does "
-                f"not fit {dtype}"
+                f"{where(i // max(math.prod(dims), 1))}: value {src[i]} does not fit {dtype}"
             )
     return np.ascontiguousarray(out).reshape((n, *dims))
 

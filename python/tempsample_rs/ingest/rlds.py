@@ -364,9 +364,9 @@ class RLDSReader:
             for k, v in record.feature_lists.items():
                 out[k[len("steps/") :] if k.startswith("steps/") else k] = v
             return out
-        for k, v in record.features.items():
-            if k.startswith("steps/"):
-                out[k[len("steps/") :]] = v
+        for key, feat in record.features.items():
+            if key.startswith("steps/"):
+                out[key[len("steps/") :]] = feat
         return out
 
     def _num_steps(
@@ -395,10 +395,10 @@ class RLDSReader:
 
     def _decode(self, leaf: _Leaf, raw: Any, t: int, where: str) -> np.ndarray:
         field = f"field 'steps/{leaf.key}'"
-        items: List[RawFeature] = raw if isinstance(raw, list) else [raw]
+        items: List[RawFeature] = list(raw) if isinstance(raw, list) else [raw]
         target = np.dtype(leaf.dtype)
         if leaf.encoding in ("bytes", "zlib"):
-            chunks = []
+            chunks: List[bytes] = []
             for f in items:
                 if f.kind != "bytes_list":
                     raise IngestError(
@@ -425,13 +425,13 @@ class RLDSReader:
                 .reshape((t, *leaf.shape))
             )
         want_kind = "float_list" if target.kind == "f" else "int64_list"
-        parts = []
+        parts: List[np.ndarray] = []
         for f in items:
             if f.kind != want_kind and not (f.kind == "empty" and leaf.size == 0):
                 raise IngestError(
                     f"{where}: {field} is {f.kind}, expected {want_kind} ({leaf.dtype})"
                 )
-            parts.append(f.values())
+            parts.append(np.asarray(f.values()))
         if isinstance(raw, list):
             bad = [i for i, p in enumerate(parts) if len(p) != leaf.size]
             if bad:
