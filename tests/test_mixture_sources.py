@@ -305,3 +305,14 @@ def test_cli_errors(tmp_path, capsys):
     )
     assert rc == 1
     assert "same dataset name" in capsys.readouterr().err
+
+
+def test_overwrite_replaces_sidecars(tmp_path):
+    combine.ingest_sources([ArrayReader("a", [("t", 3)])], tmp_path / "s", progress=False)
+    combine.ingest_sources(
+        [ArrayReader("b", [("u", 2), ("v", 2)])], tmp_path / "s", progress=False, overwrite=True
+    )
+    store = ts.Store.open(tmp_path / "s")
+    assert store.task_names == ["b/u", "b/v"]
+    assert combine.read_sources(store)["datasets"] == ["b"]
+    assert store.verify() == []

@@ -280,6 +280,13 @@ def ingest_sources(
             print(msg, file=sys.stderr)
 
     schema = _resolve_features(readers, features)
+    if overwrite and (Path(out) / "manifest.json").exists():
+        # The store writer refuses directories with files it does not know; our sidecars
+        # belong to the store being replaced.
+        for side in (SOURCES_FILE, SOURCE_EPISODES_FILE):
+            for p in (Path(out) / side, Path(out) / (side + ".tmp")):
+                if p.exists():
+                    p.unlink()
     tqdm = _tqdm(progress)
     source_rows: List[Dict[str, Any]] = []
     episode_sources: List[Tuple[int, int]] = []
