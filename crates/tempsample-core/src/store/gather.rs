@@ -1,7 +1,8 @@
 //! Gathering rows and windows of rows into caller-provided buffers.
 //!
-//! All ids are resolved and validated first, so a bad id fails before a single byte of the
-//! output is touched; the copy itself cannot fail.
+//! Every id (and episode hint) is validated first, so a bad id fails before a single byte of
+//! the output is touched; after that nothing can fail. Each id is then resolved to its
+//! episode and each requested feature is copied, chunk by chunk on the gather pool.
 
 use rayon::prelude::*;
 
@@ -38,6 +39,7 @@ pub struct GatherMeta<'a> {
 #[derive(Clone, Copy)]
 struct Loc {
     episode: usize,
+    task: u32,
     shard: u32,
     /// Row of the episode's first frame in the shard.
     base: u64,
@@ -45,11 +47,22 @@ struct Loc {
     frame: u64,
 }
 
+/// The slice of one request's outputs that belongs to a chunk of ids.
+struct Part<'s> {
+    feature: usize,
+    row: usize,
+    deltas: Option<&'s [i64]>,
+    out: &'s mut [u8],
+    pad: Option<&'s mut [bool]>,
+}
+
+type MetaPart<'s> = [Option<&'s mut [i64]>; 4];
+
 impl Store {
     /// Gathers `requests` for the global frame ids `index`.
     ///
     /// `episode_index`, when given (e.g. from the sampler), must hold each id's episode; it
-    /// is checked, which is cheaper than the binary search it replaces. `threads` caps the
+    /// is checked, which is cheaper than the lookup it replaces. `threads` caps the
     /// parallelism (`None`: [`pool::default_threads`]).
     pub fn gather(
         &self,
@@ -61,54 +74,75 @@ impl Store {
     ) -> Result<()> {
         let b = index.len();
         self.check_requests(b, episode_index, requests, &meta)?;
-        let locs = self.resolve(index, episode_index)?;
-        self.write_meta(index, &locs, meta);
+        self.validate(index, episode_index)?;
 
         let total: usize = requests.iter().map(|r| r.out.len()).sum();
-        let threads = threads.unwrap_or_else(pool::default_threads).max(1);
-        if threads == 1 || total < PARALLEL_MIN_BYTES || b < 2 {
-            for r in requests.iter_mut() {
-                self.copy_feature(&locs, r.feature, r.deltas, r.out, r.pad.as_deref_mut());
-            }
+        let threads = match threads {
+            _ if total < PARALLEL_MIN_BYTES || b < 2 => 1,
+            Some(t) => t.max(1),
+            None => pool::default_threads(),
+        };
+        let mut parts: Vec<Part<'_>> = requests
+            .iter_mut()
+            .map(|r| Part {
+                feature: r.feature,
+                row: self.row_bytes(r.feature) as usize,
+                deltas: r.deltas,
+                out: &mut *r.out,
+                pad: r.pad.as_deref_mut(),
+            })
+            .collect();
+        let meta: MetaPart<'_> = [
+            meta.index,
+            meta.episode_index,
+            meta.frame_index,
+            meta.task_index,
+        ];
+        if threads == 1 {
+            self.gather_chunk(index, episode_index, &mut parts, meta);
             return Ok(());
         }
         // Split every output along B into the same chunks; each chunk is one task.
-        let chunks = (threads * 4).min(b);
-        let per = b.div_ceil(chunks);
-        type Part<'s> = (
-            usize,
-            Option<&'s [i64]>,
-            &'s mut [u8],
-            Option<&'s mut [bool]>,
-        );
-        let mut tasks: Vec<(usize, Vec<Part<'_>>)> = (0..b.div_ceil(per))
-            .map(|c| (c * per, Vec::new()))
-            .collect();
-        for r in requests.iter_mut() {
-            let t = r.deltas.map_or(1, <[i64]>::len);
-            let row = self.row_bytes(r.feature) as usize;
-            let pads: Vec<Option<&mut [bool]>> = match r.pad.as_deref_mut() {
-                Some(p) => p.chunks_mut(per * t).map(Some).collect(),
-                None => (0..tasks.len()).map(|_| None).collect(),
-            };
-            for ((task, out), pad) in tasks
+        let per = b.div_ceil((threads * 4).min(b));
+        let n_chunks = b.div_ceil(per);
+        let mut chunk_parts: Vec<Vec<Part<'_>>> = (0..n_chunks).map(|_| Vec::new()).collect();
+        for p in parts {
+            let t = p.deltas.map_or(1, <[i64]>::len);
+            let mut pads = p.pad.map(|pad| pad.chunks_mut(per * t));
+            for (c, out) in chunk_parts
                 .iter_mut()
-                .zip(r.out.chunks_mut(per * t * row))
-                .zip(pads)
+                .zip(p.out.chunks_mut(per * t * p.row))
             {
-                task.1.push((r.feature, r.deltas, out, pad));
+                let pad = pads.as_mut().and_then(Iterator::next);
+                c.push(Part {
+                    feature: p.feature,
+                    row: p.row,
+                    deltas: p.deltas,
+                    out,
+                    pad,
+                });
             }
         }
+        let mut chunk_meta: Vec<MetaPart<'_>> = (0..n_chunks).map(|_| Default::default()).collect();
+        for (k, m) in meta.into_iter().enumerate() {
+            if let Some(m) = m {
+                for (c, piece) in chunk_meta.iter_mut().zip(m.chunks_mut(per)) {
+                    c[k] = Some(piece);
+                }
+            }
+        }
+        let ids = index.chunks(per);
+        let eps: Vec<Option<&[i64]>> = match episode_index {
+            Some(e) => e.chunks(per).map(Some).collect(),
+            None => vec![None; n_chunks],
+        };
+        let tasks: Vec<_> = ids.zip(eps).zip(chunk_parts).zip(chunk_meta).collect();
         pool::pool(threads).install(|| {
             tasks
                 .into_par_iter()
                 .with_max_len(1)
-                .for_each(|(start, parts)| {
-                    for (feature, deltas, out, pad) in parts {
-                        let n = out.len()
-                            / (deltas.map_or(1, <[i64]>::len) * self.row_bytes(feature) as usize);
-                        self.copy_feature(&locs[start..start + n], feature, deltas, out, pad);
-                    }
+                .for_each(|(((ids, eps), mut parts), meta)| {
+                    self.gather_chunk(ids, eps, &mut parts, meta);
                 })
         });
         Ok(())
@@ -195,120 +229,142 @@ impl Store {
         Ok(())
     }
 
-    fn resolve(&self, index: &[i64], episode_index: Option<&[i64]>) -> Result<Vec<Loc>> {
+    /// Range checks and episode-hint checks; nothing is written.
+    fn validate(&self, index: &[i64], episode_index: Option<&[i64]>) -> Result<()> {
         let n = self.num_frames();
-        let ne = self.episodes.len();
-        let mut locs = Vec::with_capacity(index.len());
-        for (pos, &id) in index.iter().enumerate() {
-            if id < 0 || id as u64 >= n {
-                return Err(StoreError::IndexOutOfRange {
-                    position: pos,
-                    index: id,
-                    num_frames: n,
-                });
-            }
-            let id = id as u64;
-            let ep = match episode_index {
-                Some(eps) => {
-                    let e = eps[pos];
-                    if e < 0
-                        || e as usize >= ne
-                        || !(self.starts[e as usize]..self.starts[e as usize + 1]).contains(&id)
-                    {
-                        let actual = self.episode_of(id);
-                        return Err(StoreError::arg(
-                            "episode_index",
-                            format!(
-                                "episode_index[{pos}] = {e} but index[{pos}] = {id} is in episode {actual} \
-                                 (frames [{}, {}))",
-                                self.starts[actual],
-                                self.starts[actual + 1]
-                            ),
-                        ));
-                    }
-                    e as usize
-                }
-                None => self.episode_of(id),
-            };
-            let e = &self.episodes[ep];
-            locs.push(Loc {
-                episode: ep,
-                shard: e.shard,
-                base: e.first_row,
-                len: e.length,
-                frame: id - self.starts[ep],
+        // A negative id wraps to a huge u64 and fails the same comparison.
+        if let Some(pos) = index.iter().position(|&id| id as u64 >= n) {
+            return Err(StoreError::IndexOutOfRange {
+                position: pos,
+                index: index[pos],
+                num_frames: n,
             });
         }
-        Ok(locs)
-    }
-
-    fn write_meta(&self, index: &[i64], locs: &[Loc], meta: GatherMeta<'_>) {
-        if let Some(out) = meta.index {
-            out.copy_from_slice(index);
-        }
-        if meta.episode_index.is_none() && meta.task_index.is_none() && meta.frame_index.is_none() {
-            return;
-        }
-        let mut ep = meta.episode_index;
-        let mut fr = meta.frame_index;
-        let mut tk = meta.task_index;
-        for (i, l) in locs.iter().enumerate() {
-            let e = l.episode;
-            if let Some(o) = ep.as_deref_mut() {
-                o[i] = e as i64;
-            }
-            if let Some(o) = fr.as_deref_mut() {
-                o[i] = l.frame as i64;
-            }
-            if let Some(o) = tk.as_deref_mut() {
-                o[i] = i64::from(self.episodes[e].task);
-            }
-        }
-    }
-
-    /// Copies one feature for `locs` into `out` (and `pad`), merging runs of consecutive rows
-    /// into one `memcpy`.
-    fn copy_feature(
-        &self,
-        locs: &[Loc],
-        feature: usize,
-        deltas: Option<&[i64]>,
-        out: &mut [u8],
-        mut pad: Option<&mut [bool]>,
-    ) {
-        let row = self.row_bytes(feature) as usize;
-        let Some(deltas) = deltas else {
-            for (l, dst) in locs.iter().zip(out.chunks_exact_mut(row)) {
-                let src = self.row_slice(l.shard, feature, l.base + l.frame, 1);
-                dst.copy_from_slice(src);
-            }
-            return;
+        let Some(eps) = episode_index else {
+            return Ok(());
         };
-        let t = deltas.len();
-        for (i, (l, dst)) in locs.iter().zip(out.chunks_exact_mut(row * t)).enumerate() {
-            let last = (l.len - 1) as i64;
-            let frame = l.frame as i64;
-            let mut run_start = 0usize; // first t of the current run
-            let mut run_row = 0u64; // its source row (in episode frames)
-            for (k, &d) in deltas.iter().enumerate() {
-                let want = frame.saturating_add(d);
-                let got = want.clamp(0, last);
-                if let Some(p) = pad.as_deref_mut() {
-                    p[i * t + k] = want != got;
+        let ne = self.episodes.len();
+        let inside = |e: i64, id: u64| {
+            e >= 0
+                && (e as usize) < ne
+                && (self.recs[e as usize].start..self.recs[e as usize + 1].start).contains(&id)
+        };
+        if let Some(pos) = index
+            .iter()
+            .zip(eps)
+            .position(|(&id, &e)| !inside(e, id as u64))
+        {
+            let (id, e) = (index[pos] as u64, eps[pos]);
+            let actual = self.episode_of(id);
+            return Err(StoreError::arg(
+                "episode_index",
+                format!(
+                    "episode_index[{pos}] = {e} but index[{pos}] = {id} is in episode {actual} \
+                     (frames [{}, {}))",
+                    self.recs[actual].start,
+                    self.recs[actual + 1].start
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    #[inline]
+    fn loc(&self, id: u64, ep: usize) -> Loc {
+        let r = &self.recs[ep];
+        Loc {
+            episode: ep,
+            task: r.task,
+            shard: r.shard,
+            base: r.start - self.shard_starts[r.shard as usize],
+            len: self.recs[ep + 1].start - r.start,
+            frame: id - r.start,
+        }
+    }
+
+    /// Resolves and copies one chunk of validated ids, in separate tight passes: a loop that
+    /// only looks ids up keeps many of its cache misses in flight at once, which a loop that
+    /// also calls memcpy for every id cannot (measured: fusing them was 1.7x slower).
+    fn gather_chunk(
+        &self,
+        ids: &[i64],
+        eps: Option<&[i64]>,
+        parts: &mut [Part<'_>],
+        meta: MetaPart<'_>,
+    ) {
+        let locs: Vec<Loc> = match eps {
+            Some(e) => ids
+                .iter()
+                .zip(e)
+                .map(|(&id, &ep)| self.loc(id as u64, ep as usize))
+                .collect(),
+            None => ids
+                .iter()
+                .map(|&id| self.loc(id as u64, self.episode_of(id as u64)))
+                .collect(),
+        };
+        for p in parts.iter_mut() {
+            if p.deltas.is_none() {
+                for (l, dst) in locs.iter().zip(p.out.chunks_exact_mut(p.row)) {
+                    dst.copy_from_slice(self.row_slice(l.shard, p.feature, l.base + l.frame, 1));
                 }
-                let got = got as u64;
-                if k == 0 {
-                    run_row = got;
-                } else if got != run_row + (k - run_start) as u64 {
-                    let src = self.row_slice(l.shard, feature, l.base + run_row, k - run_start);
-                    dst[run_start * row..k * row].copy_from_slice(src);
-                    run_start = k;
-                    run_row = got;
+            } else {
+                for (i, l) in locs.iter().enumerate() {
+                    self.copy_window(l, i, p);
                 }
             }
-            let src = self.row_slice(l.shard, feature, l.base + run_row, t - run_start);
-            dst[run_start * row..].copy_from_slice(src);
         }
+        let [m_index, m_episode, m_frame, m_task] = meta;
+        if let Some(out) = m_index {
+            out.copy_from_slice(ids);
+        }
+        if let Some(out) = m_episode {
+            out.iter_mut()
+                .zip(&locs)
+                .for_each(|(o, l)| *o = l.episode as i64);
+        }
+        if let Some(out) = m_frame {
+            out.iter_mut()
+                .zip(&locs)
+                .for_each(|(o, l)| *o = l.frame as i64);
+        }
+        if let Some(out) = m_task {
+            out.iter_mut()
+                .zip(&locs)
+                .for_each(|(o, l)| *o = i64::from(l.task));
+        }
+    }
+
+    /// Copies the window of id number `i` of the chunk, merging runs of consecutive rows into
+    /// one `memcpy`.
+    #[inline]
+    fn copy_window(&self, l: &Loc, i: usize, p: &mut Part<'_>) {
+        let row = p.row;
+        let deltas = p.deltas.unwrap_or(&[0]);
+        let t = deltas.len();
+        let dst = &mut p.out[i * t * row..(i + 1) * t * row];
+        let last = (l.len - 1) as i64;
+        let frame = l.frame as i64;
+        let mut run_start = 0usize; // first t of the current run
+        let mut run_row = 0u64; // its source row (in episode frames)
+        for (k, &d) in deltas.iter().enumerate() {
+            let want = frame.saturating_add(d);
+            let got = want.clamp(0, last);
+            if let Some(pad) = p.pad.as_deref_mut() {
+                pad[i * t + k] = want != got;
+            }
+            let got = got as u64;
+            if k == 0 {
+                run_row = got;
+            } else if got != run_row + (k - run_start) as u64 {
+                let src = self.row_slice(l.shard, p.feature, l.base + run_row, k - run_start);
+                dst[run_start * row..k * row].copy_from_slice(src);
+                run_start = k;
+                run_row = got;
+            }
+        }
+        let src = self.row_slice(l.shard, p.feature, l.base + run_row, t - run_start);
+        dst[run_start * row..].copy_from_slice(src);
     }
 
     #[inline]

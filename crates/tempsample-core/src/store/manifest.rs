@@ -353,6 +353,12 @@ impl Manifest {
             ));
         }
         // Lets gather compute global ids in i64 without overflow checks.
+        if t.num_episodes > u64::from(u32::MAX) {
+            return bad(format!(
+                "totals.num_episodes {} is too large",
+                t.num_episodes
+            ));
+        }
         if t.num_frames > i64::MAX as u64 / 2 {
             return bad(format!("totals.num_frames {} is too large", t.num_frames));
         }

@@ -7,6 +7,7 @@
 //! wake threads that do not exist).
 
 use std::sync::atomic::{AtomicPtr, Ordering};
+use std::sync::OnceLock;
 
 struct PoolEntry {
     pid: u32,
@@ -26,9 +27,13 @@ pub fn default_threads() -> usize {
     {
         return n;
     }
-    std::thread::available_parallelism()
-        .map_or(1, |n| n.get())
-        .min(16)
+    // `available_parallelism` reads cgroup files on Linux: tens of microseconds, so once.
+    static CPUS: OnceLock<usize> = OnceLock::new();
+    *CPUS.get_or_init(|| {
+        std::thread::available_parallelism()
+            .map_or(1, |n| n.get())
+            .min(16)
+    })
 }
 
 /// A pool of at least `threads` threads that belongs to this process.

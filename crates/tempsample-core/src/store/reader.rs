@@ -39,6 +39,14 @@ impl Advice {
     }
 }
 
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct EpRec {
+    /// Global index of the first frame; the episode ends where the next record starts.
+    pub(crate) start: u64,
+    pub(crate) shard: u32,
+    pub(crate) task: u32,
+}
+
 pub(crate) struct Shard {
     pub(crate) path: PathBuf,
     /// `None` only inside `verify` for a shard that failed its checks.
@@ -56,6 +64,17 @@ pub struct Store {
     pub(crate) episodes: Vec<Episode>,
     /// Global index of each episode's first frame, plus the total at the end.
     pub(crate) starts: Vec<u64>,
+    /// Frame-id buckets of `1 << bucket_shift` frames: the episode holding each bucket's first
+    /// frame. Turns the per-id binary search over all episodes (~30 ns, cache-missing) into one
+    /// load and a search over the one or two episodes that share a bucket.
+    pub(crate) buckets: Vec<u32>,
+    pub(crate) bucket_shift: u32,
+    /// What gather needs per episode in one 16-byte record (plus a sentinel holding
+    /// `num_frames`), so resolving an id touches one cache line instead of three arrays.
+    pub(crate) recs: Vec<EpRec>,
+    /// Global index of each shard's first frame: an episode's row in its shard is
+    /// `start - shard_starts[shard]`, since episodes tile the shards in order.
+    pub(crate) shard_starts: Vec<u64>,
     pub(crate) row_bytes: Vec<u64>,
 }
 
@@ -193,6 +212,27 @@ impl Store {
             }
         }
         let row_bytes = manifest.features.0.iter().map(|f| f.row_bytes()).collect();
+        let mut recs: Vec<EpRec> = episodes
+            .iter()
+            .zip(&starts)
+            .map(|(e, &start)| EpRec {
+                start,
+                shard: e.shard,
+                task: e.task,
+            })
+            .collect();
+        recs.push(EpRec {
+            start: at,
+            shard: 0,
+            task: 0,
+        });
+        let mut shard_starts = vec![0u64; manifest.shards.len()];
+        for (e, &start) in episodes.iter().zip(&starts) {
+            if e.first_row == 0 {
+                shard_starts[e.shard as usize] = start;
+            }
+        }
+        let (buckets, bucket_shift) = build_buckets(&recs, at);
         Ok(Store {
             root: root.into(),
             manifest,
@@ -200,6 +240,10 @@ impl Store {
             shards,
             episodes,
             starts,
+            buckets,
+            bucket_shift,
+            recs,
+            shard_starts,
             row_bytes,
         })
     }
@@ -290,8 +334,9 @@ impl Store {
     }
 
     /// Episode holding global frame `index` (which must be `< num_frames`).
+    #[inline]
     pub(crate) fn episode_of(&self, index: u64) -> usize {
-        self.starts.partition_point(|&s| s <= index) - 1
+        find_episode(&self.recs, &self.buckets, self.bucket_shift, index)
     }
 
     /// Bytes of one frame of feature `i`.
@@ -310,6 +355,42 @@ impl Store {
                 available: self.manifest.features.names(),
             })
     }
+}
+
+/// Bucket size: the average episode length rounded up to a power of two, so there are at
+/// most as many buckets as episodes.
+fn build_buckets(recs: &[EpRec], frames: u64) -> (Vec<u32>, u32) {
+    let episodes = recs.len() - 1;
+    if episodes == 0 || frames == 0 {
+        return (Vec::new(), 0);
+    }
+    let shift = frames
+        .div_ceil(episodes as u64)
+        .next_power_of_two()
+        .trailing_zeros();
+    let count = frames.div_ceil(1 << shift) as usize;
+    let mut buckets = Vec::with_capacity(count);
+    let mut e = 0usize;
+    for b in 0..count as u64 {
+        let first = b << shift;
+        while e + 1 < episodes && recs[e + 1].start <= first {
+            e += 1;
+        }
+        buckets.push(e as u32);
+    }
+    (buckets, shift)
+}
+
+#[inline]
+fn find_episode(recs: &[EpRec], buckets: &[u32], shift: u32, index: u64) -> usize {
+    let b = (index >> shift) as usize;
+    let lo = buckets[b] as usize;
+    let hi = buckets.get(b + 1).map_or(recs.len() - 2, |&e| e as usize);
+    if hi == lo {
+        return lo;
+    }
+    // The answer is in [lo, hi]: count the later episodes there that start at or before it.
+    lo + recs[lo + 1..hi + 1].partition_point(|r| r.start <= index)
 }
 
 /// The table must tile the shards in order: episode after episode, each inside its shard.
@@ -429,4 +510,46 @@ fn open_shard(
         map: Some(map),
         offsets,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bucket_lookup_matches_binary_search() {
+        // Skewed lengths: runs of 1-frame episodes between long ones.
+        let mut lengths = Vec::new();
+        for i in 0..500u64 {
+            lengths.push(match i % 10 {
+                0 => 1000,
+                1..=6 => 1,
+                _ => 1 + (i * 7919) % 37,
+            });
+        }
+        for lengths in [lengths, vec![1], vec![5], vec![3, 1 << 20, 2]] {
+            let mut starts = vec![0u64];
+            for l in &lengths {
+                starts.push(starts.last().unwrap() + l);
+            }
+            let recs: Vec<EpRec> = starts
+                .iter()
+                .map(|&start| EpRec {
+                    start,
+                    shard: 0,
+                    task: 0,
+                })
+                .collect();
+            let total = *starts.last().unwrap();
+            let (buckets, shift) = build_buckets(&recs, total);
+            assert!(buckets.len() <= lengths.len());
+            for id in (0..total)
+                .step_by(1 + total as usize / 20_000)
+                .chain([total - 1])
+            {
+                let want = starts.partition_point(|&s| s <= id) - 1;
+                assert_eq!(find_episode(&recs, &buckets, shift, id), want, "id {id}");
+            }
+        }
+    }
 }
