@@ -38,13 +38,29 @@ from tempsample_rs.store import Store, StoreWriter
 BATCH = 4096
 
 
-def rss_mib() -> float:
-    """Current resident set size of this process (MiB)."""
+def rss_mib(kind: str = "VmRSS") -> float:
+    """Resident memory of this process (MiB): ``VmRSS`` (all), ``RssAnon`` (heap: what the
+    library allocates) or ``RssFile`` (mapped page-cache pages, shared with the OS cache)."""
     with open("/proc/self/status") as f:
         for line in f:
-            if line.startswith("VmRSS:"):
+            if line.startswith(kind + ":"):
                 return int(line.split()[1]) / 1024
     return float("nan")
+
+
+def prefault(store: Store, mm: np.memmap = None) -> None:
+    """Maps every page of the store (and of ``mm``) into this process, so the timed runs see
+    page-cache hits only, not the one-time minor fault of each page's first touch."""
+    n = store.num_frames
+    frame_bytes = sum(
+        np.dtype(f["dtype"]).itemsize * int(np.prod(f["shape"])) for f in store.features.values()
+    )
+    step = max(1, (64 << 20) // max(1, frame_bytes))
+    for start in range(0, n, step):
+        store.gather(np.arange(start, min(n, start + step)))
+    if mm is not None:
+        flat = mm.reshape(-1).view(np.uint8)
+        int(flat[::4096].sum())
 
 
 def tensor_memmap(shard: Path, name: str) -> np.memmap:
@@ -105,6 +121,7 @@ def hot(path: Path, feature: str, threads: List[int], reps: int, rng) -> None:
     store = Store.open(path)
     mm = tensor_memmap(store.path / store.manifest["shards"][0]["file"], feature)
     n, row_bytes = mm.shape[0], mm[0].nbytes
+    prefault(store, mm)
     batches = [rng.integers(0, n, BATCH) for _ in range(reps)]
     buf = np.empty((BATCH, *mm.shape[1:]), mm.dtype)
     # The machine's ceiling: one contiguous copy of the same byte count (anonymous memory).
@@ -155,6 +172,9 @@ def windows(path: Path, threads: List[int], reps: int, rng) -> None:
     starts, lengths = store.episode_starts, store.episode_lengths
     shard = store.path / store.manifest["shards"][0]["file"]
     mms = {k: tensor_memmap(shard, k) for k in deltas}
+    prefault(store)
+    for m in mms.values():
+        int(m.reshape(-1).view(np.uint8)[::4096].sum())
     b = 256
     batches = [rng.integers(0, store.num_frames, b) for _ in range(reps)]
 
@@ -241,24 +261,31 @@ def scale(root: Path, threads: List[int], rng) -> None:
                 w.add_episode(f"task{e % 13}", {"x": block + e * ep_len})
         print(f"  write: {time.perf_counter() - t0:.1f} s")
     disk = sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
-    rss0 = rss_mib()
+    rss0 = rss_mib("RssAnon")
     t0 = time.perf_counter()
     s = Store.open(path)
     t_open = time.perf_counter() - t0
-    rss1 = rss_mib()
+    rss1 = rss_mib("RssAnon")
     print(
         f"  open: {t_open * 1e3:.0f} ms, {s.num_episodes:,} episodes, "
         f"{len(s.manifest['shards'])} shards, "
-        f"{disk / 2**30:.2f} GiB on disk; RSS +{rss1 - rss0:.0f} MiB after open"
+        f"{disk / 2**30:.2f} GiB on disk; anonymous RSS +{rss1 - rss0:.0f} MiB after open"
     )
-    for t in threads:
-        batches = [rng.integers(0, frames, BATCH) for _ in range(20)]
-        sec = median_time(lambda i, t=t: s.gather(i, threads=t), batches)
-        got = s.gather(batches[0])["x"]
-        assert np.array_equal(got, batches[0])
-        print(f"  gather {BATCH} rows t={t}: {sec * 1e3:.2f} ms, {BATCH / sec / 1e6:.2f} M rows/s")
+    for phase in ("first touch", "prefaulted"):
+        if phase == "prefaulted":
+            prefault(s)
+        for t in threads:
+            batches = [rng.integers(0, frames, BATCH) for _ in range(20)]
+            sec = median_time(lambda i, t=t: s.gather(i, threads=t), batches)
+            got = s.gather(batches[0])["x"]
+            assert np.array_equal(got, batches[0])
+            print(
+                f"  gather {BATCH} rows t={t} ({phase}): {sec * 1e3:.2f} ms, "
+                f"{BATCH / sec / 1e6:.2f} M rows/s"
+            )
     print(
-        f"  RSS after gathers: {rss_mib():.0f} MiB "
+        f"  RSS after gathers: anonymous {rss_mib('RssAnon'):.0f} MiB, "
+        f"mapped file pages {rss_mib('RssFile'):.0f} MiB "
         f"(peak {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB)"
     )
 

@@ -305,8 +305,15 @@ impl Store {
         };
         for p in parts.iter_mut() {
             if p.deltas.is_none() {
-                for (l, dst) in locs.iter().zip(p.out.chunks_exact_mut(p.row)) {
-                    dst.copy_from_slice(self.row_slice(l.shard, p.feature, l.base + l.frame, 1));
+                // Consecutive ids mostly share a shard: look its tensor up only on a change.
+                let (row, mut shard, mut data) = (p.row, u32::MAX, &[][..]);
+                for (l, dst) in locs.iter().zip(p.out.chunks_exact_mut(row)) {
+                    if l.shard != shard {
+                        shard = l.shard;
+                        data = self.tensor(shard, p.feature);
+                    }
+                    let at = (l.base + l.frame) as usize * row;
+                    dst.copy_from_slice(&data[at..at + row]);
                 }
             } else {
                 for (i, l) in locs.iter().enumerate() {
@@ -365,6 +372,16 @@ impl Store {
         }
         let src = self.row_slice(l.shard, p.feature, l.base + run_row, t - run_start);
         dst[run_start * row..].copy_from_slice(src);
+    }
+
+    /// The bytes of feature `feature` in shard `shard` (all its rows).
+    #[inline]
+    fn tensor(&self, shard: u32, feature: usize) -> &[u8] {
+        let s = &self.shards[shard as usize];
+        let map = s.map.as_ref().expect("open checked every shard");
+        let rows = self.shard_frames[shard as usize] as usize;
+        let at = s.offsets[feature] as usize;
+        &map[at..at + rows * self.row_bytes[feature] as usize]
     }
 
     #[inline]

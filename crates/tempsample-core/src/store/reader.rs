@@ -75,6 +75,7 @@ pub struct Store {
     /// Global index of each shard's first frame: an episode's row in its shard is
     /// `start - shard_starts[shard]`, since episodes tile the shards in order.
     pub(crate) shard_starts: Vec<u64>,
+    pub(crate) shard_frames: Vec<u64>,
     pub(crate) row_bytes: Vec<u64>,
 }
 
@@ -233,6 +234,7 @@ impl Store {
             }
         }
         let (buckets, bucket_shift) = build_buckets(&recs, at);
+        let shard_frames = manifest.shards.iter().map(|s| s.num_frames).collect();
         Ok(Store {
             root: root.into(),
             manifest,
@@ -244,6 +246,7 @@ impl Store {
             bucket_shift,
             recs,
             shard_starts,
+            shard_frames,
             row_bytes,
         })
     }
