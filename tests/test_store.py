@@ -522,3 +522,39 @@ def test_error_classes_importable():
 
     for name in ("StoreError", "StoreCorruptError", "SchemaError", "GatherIndexError"):
         assert issubclass(getattr(errors, name), errors.TempsampleError)
+
+
+def test_gather_releases_the_gil(tmp_path):
+    """While one thread is inside a long gather, another keeps running Python code."""
+    import threading
+
+    spec = {"x": {"dtype": "uint8", "shape": [2048]}}
+    with StoreWriter(tmp_path / "s", spec, fsync=False) as w:
+        for _ in range(8):
+            w.add_episode("t", {"x": np.ones((512, 2048), np.uint8)})
+    s = Store.open(tmp_path / "s")
+    idx = np.random.default_rng(0).integers(0, s.num_frames, 8000)
+    deltas = {"x": range(8)}
+    out = s.gather(idx, deltas=deltas, threads=1)  # also faults the pages in
+
+    def one_gather() -> float:
+        t0 = time.perf_counter()
+        s.gather(idx, deltas=deltas, out=out, threads=1)
+        return time.perf_counter() - t0
+
+    for _attempt in range(3):
+        duration = min(one_gather() for _ in range(2))
+        worker = threading.Thread(target=one_gather)
+        gaps, last = [], time.perf_counter()
+        worker.start()
+        while worker.is_alive():
+            now = time.perf_counter()
+            gaps.append(now - last)
+            last = now
+        worker.join()
+        # Holding the GIL would stall this loop for the whole gather.
+        if len(gaps) > 10 and max(gaps) < 0.5 * duration:
+            return
+    pytest.fail(
+        f"main thread stalled {max(gaps) * 1e3:.1f} ms during a {duration * 1e3:.1f} ms gather"
+    )
