@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import pickle
+import shutil
 import signal
 import struct
 import subprocess
@@ -515,6 +516,8 @@ def test_open_many_shards_fast(tmp_path):
     assert s.gather([0, 5000, n - 1])["x"].tolist() == [0, 5000, n - 1]
     assert min(cpus) < 0.5, f"opening {n} shards used {min(cpus):.2f} s of CPU"
     assert min(walls) < 1.0, f"opening {n} shards took {min(walls):.2f} s"
+    del s
+    shutil.rmtree(path)  # 10k files: don't leave them for pytest's basetemp rotation
 
 
 def test_error_classes_importable():

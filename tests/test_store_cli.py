@@ -79,3 +79,13 @@ def test_verify_and_inspect_missing(tmp_path, capsys):
     assert "not found" in capsys.readouterr().err
     assert main(["inspect", str(tmp_path / "nope")]) == 1
     assert "not found" in capsys.readouterr().err
+
+
+def test_inspect_and_verify_empty_store(tmp_path, capsys):
+    path = tmp_path / "empty"
+    with StoreWriter(path, {"x": {"dtype": "int8", "shape": []}}, allow_empty=True, fsync=False):
+        pass
+    assert main(["inspect", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "frames   0" in out and "imbalance (max/min frames per task): n/a" in out
+    assert main(["verify", str(path)]) == 0

@@ -98,10 +98,15 @@ impl Store {
             meta.frame_index,
             meta.task_index,
         ];
-        if threads == 1 {
+        let pool = if threads > 1 {
+            pool::pool(threads)
+        } else {
+            None
+        };
+        let Some(pool) = pool else {
             self.gather_chunk(index, episode_index, &mut parts, meta);
             return Ok(());
-        }
+        };
         // Split every output along B into the same chunks; each chunk is one task.
         let per = b.div_ceil((threads * 4).min(b));
         let n_chunks = b.div_ceil(per);
@@ -137,7 +142,7 @@ impl Store {
             None => vec![None; n_chunks],
         };
         let tasks: Vec<_> = ids.zip(eps).zip(chunk_parts).zip(chunk_meta).collect();
-        pool::pool(threads).install(|| {
+        pool.install(|| {
             tasks
                 .into_par_iter()
                 .with_max_len(1)

@@ -36,15 +36,16 @@ pub fn default_threads() -> usize {
     })
 }
 
-/// A pool of at least `threads` threads that belongs to this process.
-pub fn pool(threads: usize) -> &'static rayon::ThreadPool {
+/// A pool of at least `threads` threads that belongs to this process; `None` if the threads
+/// cannot be started (e.g. a thread limit), in which case callers work serially.
+pub fn pool(threads: usize) -> Option<&'static rayon::ThreadPool> {
     let pid = std::process::id();
     let current = POOL.load(Ordering::Acquire);
     if !current.is_null() {
         // SAFETY: entries are leaked boxes that are never freed, so the pointer stays valid.
         let entry = unsafe { &*current };
         if entry.pid == pid && entry.threads >= threads {
-            return &entry.pool;
+            return Some(&entry.pool);
         }
     }
     let threads = threads.max(default_threads());
@@ -52,7 +53,7 @@ pub fn pool(threads: usize) -> &'static rayon::ThreadPool {
         .num_threads(threads)
         .thread_name(|i| format!("tempsample-gather-{i}"))
         .build()
-        .expect("cannot start gather threads");
+        .ok()?;
     let entry: &'static PoolEntry = Box::leak(Box::new(PoolEntry { pid, threads, pool }));
     // Losing this race only means another thread's pool is used next time; ours stays valid.
     let _ = POOL.compare_exchange(
@@ -61,5 +62,5 @@ pub fn pool(threads: usize) -> &'static rayon::ThreadPool {
         Ordering::AcqRel,
         Ordering::Acquire,
     );
-    &entry.pool
+    Some(&entry.pool)
 }

@@ -190,10 +190,14 @@ impl Store {
         };
         // Opening is a handful of syscalls per shard; with thousands of shards doing them on
         // several threads keeps `open` well under a second.
-        let opened: Vec<_> = if manifest.shards.len() >= 256 {
-            pool::pool(1).install(|| manifest.shards.par_iter().map(open_one).collect())
+        let pool = if manifest.shards.len() >= 256 {
+            pool::pool(1)
         } else {
-            manifest.shards.iter().map(open_one).collect()
+            None
+        };
+        let opened: Vec<_> = match pool {
+            Some(p) => p.install(|| manifest.shards.par_iter().map(open_one).collect()),
+            None => manifest.shards.iter().map(open_one).collect(),
         };
         let mut shards = Vec::with_capacity(manifest.shards.len());
         for (path, opened) in opened {

@@ -402,7 +402,7 @@ impl StoreWriter {
                 None => frames = Some((t, &f.name)),
                 _ => {}
             }
-            if d.bytes.len() as u64 != t * f.row_bytes() {
+            if Some(d.bytes.len() as u64) != t.checked_mul(f.row_bytes()) {
                 return Err(err(
                     &f.name,
                     format!(
@@ -410,7 +410,7 @@ impl StoreWriter {
                         d.bytes.len(),
                         d.shape,
                         f.dtype,
-                        t * f.row_bytes()
+                        t.saturating_mul(f.row_bytes())
                     ),
                 ));
             }
