@@ -128,9 +128,14 @@ impl Store {
         mut problems: Option<&mut Vec<StoreError>>,
     ) -> Result<Store> {
         if !root.is_dir() {
+            let what = if root.exists() {
+                "store directory (the path is not a directory)"
+            } else {
+                "store directory"
+            };
             return Err(StoreError::NotFound {
                 path: root.into(),
-                what: "store directory".into(),
+                what: what.into(),
             });
         }
         let mpath = root.join(MANIFEST_FILE);
