@@ -73,6 +73,9 @@ def main() -> None:
     parser.add_argument("--schedule", default="cosine:1:5")
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--checkpoint-every", type=int, default=50)
+    parser.add_argument(
+        "--stop-after", type=int, help="exit after this many steps (simulates a preemption)"
+    )
     args = parser.parse_args()
 
     distributed = "WORLD_SIZE" in os.environ
@@ -140,6 +143,8 @@ def main() -> None:
             tmp = ckpt_path.with_suffix(".tmp")
             torch.save(state, tmp)
             os.replace(tmp, ckpt_path)  # atomic: a kill never leaves half a checkpoint
+        if args.stop_after is not None and done >= args.stop_after:
+            break
     if rank == 0:
         print(f"finished {args.steps} steps in {time.perf_counter() - t0:.1f} s")
     if distributed:
