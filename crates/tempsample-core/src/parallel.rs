@@ -1,45 +1,68 @@
-//! The engine's thread pool, safe under fork.
+//! The engine's thread pool, safe under fork, and helpers to split bulk work over it.
 //!
-//! The torch DataLoader forks its workers; a forked child inherits rayon's global pool object but
-//! none of its threads, so the first parallel call would hang. We keep our own pool tagged with
-//! the process id and build a fresh one when the pid changes (the child's first use).
+//! The torch DataLoader forks its workers after the parent opened (and often used) a store.
+//! A forked child inherits rayon's data structures but none of its threads, so a global pool
+//! would hang forever. We keep our own pool tagged with the pid that built it and build a new
+//! one when the pid changes (the child's copy is leaked on purpose: dropping it would try to
+//! wake threads that do not exist).
 
-use rayon::{ThreadPool, ThreadPoolBuilder};
-use std::sync::{Arc, Mutex};
+use std::sync::atomic::{AtomicPtr, Ordering};
+use std::sync::OnceLock;
 
-static POOL: Mutex<Option<(u32, Arc<ThreadPool>)>> = Mutex::new(None);
+struct PoolEntry {
+    pid: u32,
+    threads: usize,
+    pool: rayon::ThreadPool,
+}
 
-/// Threads for bulk work: `TEMPSAMPLE_NUM_THREADS`, else the available cores.
-pub fn num_threads() -> usize {
-    std::env::var("TEMPSAMPLE_NUM_THREADS")
+static POOL: AtomicPtr<PoolEntry> = AtomicPtr::new(std::ptr::null_mut());
+
+/// Threads used when the caller does not say: `TEMPSAMPLE_NUM_THREADS`, else the number of
+/// CPUs this process may run on (capped at 16: copies saturate memory bandwidth before that).
+pub fn default_threads() -> usize {
+    if let Some(n) = std::env::var("TEMPSAMPLE_NUM_THREADS")
         .ok()
         .and_then(|v| v.trim().parse::<usize>().ok())
         .filter(|&n| n > 0)
-        .unwrap_or_else(|| {
-            std::thread::available_parallelism()
-                .map(|n| n.get())
-                .unwrap_or(1)
-        })
+    {
+        return n;
+    }
+    // `available_parallelism` reads cgroup files on Linux: tens of microseconds, so once.
+    static CPUS: OnceLock<usize> = OnceLock::new();
+    *CPUS.get_or_init(|| {
+        std::thread::available_parallelism()
+            .map_or(1, |n| n.get())
+            .min(16)
+    })
 }
 
-/// This process's pool (created on first use, and again after a fork).
-pub fn pool() -> Arc<ThreadPool> {
+/// A pool of at least `threads` threads that belongs to this process; `None` if the threads
+/// cannot be started (e.g. a thread limit), in which case callers work serially.
+pub fn pool(threads: usize) -> Option<&'static rayon::ThreadPool> {
     let pid = std::process::id();
-    let mut guard = POOL.lock().unwrap_or_else(|e| e.into_inner());
-    if let Some((owner, pool)) = guard.as_ref() {
-        if *owner == pid {
-            return pool.clone();
+    let current = POOL.load(Ordering::Acquire);
+    if !current.is_null() {
+        // SAFETY: entries are leaked boxes that are never freed, so the pointer stays valid.
+        let entry = unsafe { &*current };
+        if entry.pid == pid && entry.threads >= threads {
+            return Some(&entry.pool);
         }
     }
-    let pool = Arc::new(
-        ThreadPoolBuilder::new()
-            .num_threads(num_threads())
-            .thread_name(|i| format!("tempsample-{i}"))
-            .build()
-            .expect("building a thread pool"),
+    let threads = threads.max(default_threads());
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .thread_name(|i| format!("tempsample-{i}"))
+        .build()
+        .ok()?;
+    let entry: &'static PoolEntry = Box::leak(Box::new(PoolEntry { pid, threads, pool }));
+    // Losing this race only means another thread's pool is used next time; ours stays valid.
+    let _ = POOL.compare_exchange(
+        current,
+        entry as *const PoolEntry as *mut PoolEntry,
+        Ordering::AcqRel,
+        Ordering::Acquire,
     );
-    *guard = Some((pid, pool.clone()));
-    pool
+    Some(&entry.pool)
 }
 
 /// Calls `f` on disjoint ranges covering `0..n`: in this process's pool when `n` is at least
@@ -50,17 +73,22 @@ pub fn for_each_range(
     threshold: usize,
     f: impl Fn(std::ops::Range<usize>) + Sync + Send,
 ) {
-    let threads = num_threads();
-    if n < threshold || threads <= 1 {
+    let threads = default_threads();
+    let pool = if n >= threshold && threads > 1 {
+        pool(threads)
+    } else {
+        None
+    };
+    let Some(pool) = pool else {
         if n > 0 {
             f(0..n);
         }
         return;
-    }
+    };
     use rayon::prelude::*;
     let chunks = (threads * 4).min((n / (threshold / 4).max(1)).max(1));
     let chunk = n.div_ceil(chunks);
-    pool().install(|| {
+    pool.install(|| {
         (0..chunks).into_par_iter().for_each(|c| {
             let lo = c * chunk;
             let hi = ((c + 1) * chunk).min(n);

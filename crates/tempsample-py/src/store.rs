@@ -10,8 +10,8 @@ use numpy::{PyArray1, PyArrayDyn, PyArrayMethods, PyReadonlyArray1, PyReadwriteA
 use pyo3::prelude::*;
 use pyo3::types::PyTuple;
 use tempsample_core::store::{
-    pool, Advice, DType, EpisodeData, FeatureRequest, GatherMeta, Schema, Store, StoreError,
-    StoreWriter, WriterOptions,
+    Advice, DType, EpisodeData, FeatureRequest, GatherMeta, Schema, Store, StoreError, StoreWriter,
+    WriterOptions,
 };
 
 use crate::errors::py_error;
@@ -367,7 +367,7 @@ fn verify_store(py: Python<'_>, path: PathBuf) -> Vec<String> {
 /// Threads a gather uses by default (`TEMPSAMPLE_NUM_THREADS`, else the CPU count).
 #[pyfunction]
 fn default_gather_threads() -> usize {
-    pool::default_threads()
+    tempsample_core::parallel::default_threads()
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {

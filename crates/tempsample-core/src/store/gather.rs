@@ -7,8 +7,8 @@
 use rayon::prelude::*;
 
 use super::error::{Result, StoreError};
-use super::pool;
 use super::reader::Store;
+use crate::parallel as pool;
 
 /// Below this many bytes a gather runs on the calling thread: handing work to the pool costs
 /// a few microseconds, more than copying this much.

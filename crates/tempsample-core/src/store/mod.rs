@@ -10,7 +10,6 @@ mod error;
 mod fsutil;
 mod gather;
 mod manifest;
-pub mod pool;
 mod reader;
 mod safetensors;
 mod table;

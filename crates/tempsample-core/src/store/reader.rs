@@ -11,9 +11,9 @@ use rayon::prelude::*;
 
 use super::fsutil::hash_file;
 use super::manifest::{Manifest, Schema, ShardEntry, LOCK_FILE, MANIFEST_FILE, SHARDS_DIR};
-use super::pool;
 use super::safetensors::{check_header, header_len};
 use super::table::{self, Episode};
+use crate::parallel as pool;
 
 /// Access pattern hint passed to `madvise` for every shard.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
