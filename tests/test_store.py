@@ -561,3 +561,15 @@ def test_gather_releases_the_gil(tmp_path):
     pytest.fail(
         f"main thread stalled {max(gaps) * 1e3:.1f} ms during a {duration * 1e3:.1f} ms gather"
     )
+
+
+def test_overwrite_refuses_foreign_files_without_breaking_the_store(tmp_path):
+    """A store with a file the writer does not know stays intact when overwrite is refused."""
+    path = tmp_path / "s"
+    feats = {"x": {"dtype": "float32", "shape": [1]}}
+    with StoreWriter(path, features=feats) as w:
+        w.add_episode("a", {"x": np.zeros((3, 1), np.float32)})
+    (path / "notes.txt").write_text("mine")
+    with pytest.raises(StoreExistsError, match="notes.txt"):
+        StoreWriter(path, features=feats, overwrite=True)
+    assert Store.open(path).num_frames == 3

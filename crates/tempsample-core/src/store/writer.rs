@@ -155,20 +155,13 @@ impl StoreWriter {
     fn claim_directory(&mut self) -> Result<()> {
         let root = self.root.clone();
         let manifest = root.join(MANIFEST_FILE);
-        if manifest.exists() {
-            if !self.opts.overwrite {
-                return Err(StoreError::Exists {
-                    path: root,
-                    reason:
-                        "already holds a store (manifest.json); pass overwrite=True to replace it"
-                            .into(),
-                });
-            }
-            // Manifest first: from here on the old store no longer opens as valid.
-            fs::remove_file(&manifest).map_err(|e| StoreError::io(&manifest, "remove", e))?;
-            if self.opts.fsync {
-                fsync_dir(&root)?;
-            }
+        let committed = manifest.exists();
+        if committed && !self.opts.overwrite {
+            return Err(StoreError::Exists {
+                path: root,
+                reason: "already holds a store (manifest.json); pass overwrite=True to replace it"
+                    .into(),
+            });
         }
         let mut leftovers = Vec::new();
         for entry in fs::read_dir(&root).map_err(|e| StoreError::io(&root, "list directory", e))? {
@@ -201,6 +194,15 @@ impl StoreWriter {
             } else if name != LOCK_FILE {
                 leftovers.push(entry.path());
             }
+        }
+        // Only now, with no foreign file found, retire the old store: manifest first, so from
+        // here on it no longer opens as valid.
+        if committed {
+            fs::remove_file(&manifest).map_err(|e| StoreError::io(&manifest, "remove", e))?;
+            if self.opts.fsync {
+                fsync_dir(&root)?;
+            }
+            leftovers.retain(|p| p != &manifest);
         }
         if !leftovers.is_empty() {
             if !self.opts.overwrite {
