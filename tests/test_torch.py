@@ -396,3 +396,10 @@ def test_state_files_are_written_atomically(tmp_path, small_store):
     save_state(tmp_path / "s.json", state)
     assert load_state(tmp_path / "s.json") == json.loads(json.dumps(state))
     assert not (tmp_path / "s.json.tmp").exists()
+
+
+def test_spawned_workers_rebuild_the_same_stream(small_store):
+    """With the spawn start method the dataset is pickled (store by path, sampler by recipe)."""
+    ref = stream(make_ds(small_store, total_steps=6))
+    got = stream(make_ds(small_store, total_steps=6), 2, multiprocessing_context="spawn")
+    np.testing.assert_array_equal(indices(got), indices(ref))
