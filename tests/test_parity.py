@@ -126,14 +126,14 @@ def test_cli_parity_main_then_ablation(tmp_path):
     for png in ("parity_accuracy.png", "parity_loss.png", "parity_remix_alpha.png"):
         assert (out / png).stat().st_size > 0
     assert len(list(cache.glob("*remix_weights_seed*.json"))) == 2
-    runs = json.loads((out / "parity_runs.json").read_text())["runs"]
+    runs = json.loads((cache / "main_runs.json").read_text())["runs"]
     assert set(runs) == {"random", "fixed5", "remix"} and len(runs["remix"]) == 2
 
     ablation = ["--seeds", "0", "--samplers", "cosine_warm", "linear_decay", "--ablation"]
     assert main([*args, *ablation]) == 0
     page = (out / "parity.md").read_text()
     assert page.index("## Samplers compared") < page.index("## Schedule ablation")
-    assert "Warming (1 -> 5)" in page and "Low-resource" in page
+    assert "Warming (1 -> 5)" in page and "Low-resource" in page and "best first" in page
     # Re-running a section replaces it (cached runs make it quick).
     assert main([*args, "--seeds", "0", "1", "--samplers", "random", "fixed5", "remix"]) == 0
     assert (out / "parity.md").read_text().count("## Samplers compared") == 1

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.util
+import os
 import shlex
 import sys
 import time
@@ -178,8 +179,9 @@ def run(args: argparse.Namespace) -> int:
         flags.append("--ablation")
     flags.append(f"--out {shlex.quote(args.out)}")
     command = "tempsample experiment parity " + " ".join(flags)
+    raw = os.path.join(args.cache_dir, f"{section}_runs.json") if args.cache_dir else None
     page = parity.write_results(
-        results, config, args.seeds, args.out, section, command, time.perf_counter() - t0
+        results, config, args.seeds, args.out, section, command, time.perf_counter() - t0, raw
     )
     print(f"wrote {page} ({section}) in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
     return 0

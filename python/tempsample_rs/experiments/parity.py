@@ -799,6 +799,41 @@ def ablation_tables(results: Dict[str, List[RunResult]], threshold: float) -> st
     return "\n\n".join(out)
 
 
+def summary_lines(results: Dict[str, List[RunResult]], threshold: float) -> str:
+    """Markdown bullets ranking the samplers on the tables' numbers (no judgement added)."""
+    any_runs = next(iter(results.values()))
+    num_tasks = any_runs[0].test_acc.shape[1]
+    high, low = _groups(num_tasks)
+
+    def ranking(metric: Callable[[RunResult], float]) -> str:
+        rows = []
+        for sampler, runs in results.items():
+            mean, half, _ = mean_ci([metric(r) for r in runs])
+            rows.append((mean, f"{sampler_label(sampler)} {_fmt(mean, half, 3)}"))
+        return "; ".join(text for _, text in sorted(rows, key=lambda r: -r[0]))
+
+    reached = []
+    for sampler, runs in results.items():
+        n_all = sum(int(not np.isnan(steps_to_accuracy(r, threshold)).any()) for r in runs)
+        tasks = np.mean([np.sum(~np.isnan(steps_to_accuracy(r, threshold))) for r in runs])
+        reached.append(
+            f"{sampler_label(sampler)} {tasks:.1f} tasks per seed ({n_all}/{len(runs)} seeds: all)"
+        )
+    return "\n".join(
+        [
+            "- Final accuracy, mean over all tasks, best first: "
+            + ranking(lambda r: float(r.test_acc[-1].mean())),
+            f"- Final accuracy, low-resource tasks {low[0] + 1}-{num_tasks}, best first: "
+            + ranking(lambda r: float(r.test_acc[-1, low].mean())),
+            f"- Final accuracy, high-resource tasks 1-{high[-1] + 1}, best first: "
+            + ranking(lambda r: float(r.test_acc[-1, high].mean())),
+            "- Mean accuracy over training (all tasks), best first: "
+            + ranking(lambda r: float(r.test_acc.mean())),
+            f"- Tasks that reached {threshold:.0%}: " + "; ".join(reached),
+        ]
+    )
+
+
 def plot_curves(results: Dict[str, List[RunResult]], path: str, metric: str, title: str) -> None:
     """Per-task curves of ``metric`` (``test_acc`` or ``test_loss``): seed mean, 95% CI band."""
     import matplotlib
@@ -928,8 +963,12 @@ def write_results(
     section: str,
     command: str,
     wall_s: float,
+    raw_path: Optional[str] = None,
 ) -> str:
-    """Write the PNGs and this section of ``out_dir/parity.md``; returns the page path."""
+    """Write the PNGs and this section of ``out_dir/parity.md``; returns the page path.
+
+    ``raw_path``: also write every run's curves there as JSON.
+    """
     os.makedirs(out_dir, exist_ok=True)
     page = os.path.join(out_dir, "parity.md")
     compute_s = sum(r.wall_s for runs in results.values() for r in runs)
@@ -966,6 +1005,10 @@ def write_results(
         if "remix" in results:
             plot_remix_alpha(results["remix"], os.path.join(out_dir, "parity_remix_alpha.png"))
         parts += [
+            "### Summary (generated from the runs below)",
+            "",
+            summary_lines(results, config.threshold),
+            "",
             f"### Steps to {config.threshold:.0%} test accuracy (mean ± 95% CI over seeds; "
             "evaluated every "
             f"{config.eval_every} steps; a mean over fewer seeds says how many reached it)",
@@ -984,10 +1027,19 @@ def write_results(
         if "remix" in results:
             parts += ["![remix weights](parity_remix_alpha.png)", ""]
     else:
-        parts += [ablation_tables(results, config.threshold), ""]
+        parts += [
+            "### Summary (generated from the runs below)",
+            "",
+            summary_lines(results, config.threshold),
+            "",
+            ablation_tables(results, config.threshold),
+            "",
+        ]
     update_page(page, section, "\n".join(parts))
-    raw = os.path.join(out_dir, f"{prefix}_runs.json")
-    with open(raw, "w") as f:
+    if raw_path is None:
+        return page
+    os.makedirs(os.path.dirname(os.path.abspath(raw_path)), exist_ok=True)
+    with open(raw_path, "w") as f:
         json.dump(
             {
                 "config": asdict(config),
