@@ -587,6 +587,7 @@ def run_experiment(
         for sampler in order:
             cached = cache.load(sampler, seed)
             if cached is not None:
+                cached.extra["from_cache"] = True
                 results[sampler].append(cached)
                 if log:
                     log(f"{sampler} seed {seed}: cached ({cached.wall_s:.1f} s when run)")
@@ -855,12 +856,15 @@ def plot_curves(results: Dict[str, List[RunResult]], path: str, metric: str, tit
             m = v.mean(axis=0)
             (line,) = ax.plot(steps, m, label=sampler_label(sampler), lw=1.3)
             if v.shape[0] > 1:
-                half = _t975(v.shape[0] - 1) * v.std(axis=0, ddof=1) / math.sqrt(v.shape[0])
-                ax.fill_between(steps, m - half, m + half, color=line.get_color(), alpha=0.15, lw=0)
+                # The seeds' range: a t-interval over 3 seeds is too wide to read overlaid.
+                lo, hi = v.min(axis=0), v.max(axis=0)
+                ax.fill_between(steps, lo, hi, color=line.get_color(), alpha=0.12, lw=0)
         ax.set_title(name, fontsize=9)
         ax.grid(alpha=0.3)
         if metric == "test_loss":
             ax.set_yscale("log")
+        else:
+            ax.set_ylim(0.3, 1.02)
     for ax in list(axes.flat)[len(panels) :]:
         ax.axis("off")
     handles, labels = axes.flat[0].get_legend_handles_labels()
@@ -972,25 +976,31 @@ def write_results(
     os.makedirs(out_dir, exist_ok=True)
     page = os.path.join(out_dir, "parity.md")
     compute_s = sum(r.wall_s for runs in results.values() for r in runs)
+    n_runs = sum(len(runs) for runs in results.values())
+    n_cached = sum(bool(r.extra.get("from_cache")) for runs in results.values() for r in runs)
     prefix = "parity" if section == "main" else "parity_ablation"
     plot_curves(
         results,
         os.path.join(out_dir, f"{prefix}_accuracy.png"),
         "test_acc",
-        "Per-task test accuracy (mean over seeds, 95% CI band)",
+        "Per-task test accuracy (line: mean over seeds; band: min to max over seeds)",
     )
     plot_curves(
         results,
         os.path.join(out_dir, f"{prefix}_loss.png"),
         "test_loss",
-        "Per-task test loss (BCE; mean over seeds, 95% CI band)",
+        "Per-task test loss (BCE; line: mean over seeds; band: min to max over seeds)",
     )
     sizes = ParityProblem(config, seeds[0]).sizes
     parts = [
         "## Samplers compared" if section == "main" else "## Schedule ablation",
         "",
-        f"Command (wall time {wall_s / 60:.1f} min for this invocation; the training runs took "
-        f"{compute_s / 60:.1f} min of compute in total, summed over runs, cached runs included):",
+        f"Command. Training took {compute_s / 60:.1f} min of wall time summed over its "
+        f"{n_runs} runs (ReMix runs include their DRO stage; one core, "
+        "`torch.set_num_threads(1)`, on a shared 2-core machine); "
+        f"the invocation that wrote this section took {wall_s / 60:.1f} min and trained "
+        f"{n_runs - n_cached} of them ({n_cached} were read from its run cache, with the time "
+        "they took when trained):",
         "",
         f"```\n{command}\n```",
         "",
