@@ -52,6 +52,17 @@ __all__ = [
     "run_remix_weights",
     "steps_to_accuracy",
     "run_experiment",
+    "mean_ci",
+    "steps_table",
+    "accuracy_table",
+    "probability_table",
+    "ablation_tables",
+    "summary_lines",
+    "plot_curves",
+    "plot_remix_alpha",
+    "setup_text",
+    "update_page",
+    "write_results",
 ]
 
 # Bump when a change alters training results, so cached runs are not reused across it.
