@@ -885,7 +885,7 @@ def plot_curves(results: Dict[str, List[RunResult]], path: str, metric: str, tit
         ax.set_xlabel("step")
     fig.suptitle(title, fontsize=11)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=90)
     plt.close(fig)
 
 
@@ -911,7 +911,7 @@ def plot_remix_alpha(runs: List[RunResult], path: str) -> None:
     ax.legend(fontsize=7, ncol=2)
     ax.set_title("ReMix task weights during the proxy run (mean over seeds)", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=90)
     plt.close(fig)
 
 
@@ -945,7 +945,7 @@ def update_page(path: str, section: str, body: str) -> None:
     os.replace(tmp, path)
 
 
-def setup_text(config: ParityConfig, seeds: Sequence[int]) -> str:
+def setup_text(config: ParityConfig, seeds: Sequence[int], with_remix: bool = True) -> str:
     """The setup paragraph of a results section: what was run and how it differs from the paper."""
     sizes = zipf_task_sizes(config.num_tasks, config.zipf_alpha, config.resolved_pool_size)
     p = sizes / sizes.sum()
@@ -962,11 +962,15 @@ def setup_text(config: ParityConfig, seeds: Sequence[int]) -> str:
         f"`IndexSampler`, which picks the task and the item of every training sample. Test "
         f"accuracy every {config.eval_every} steps. Seeds {list(seeds)} (each seed: its own bit "
         f"subsets, pool, test set, init and sample stream; all samplers of a seed share them). "
-        f"Intervals are 95% Student-t intervals over seeds. ReMix (eta = {config.remix_eta}, "
-        f"c = {config.remix_smoothing}): the reference is the random-sampler run of the same seed "
-        f"at its best validation loss (10k held-out samples at the base mixture), the DRO proxy "
-        f"runs {config.steps:,} steps on base-mixture batches, and the final model trains with the "
-        f"averaged weights."
+        "Intervals are 95% Student-t intervals over seeds."
+    ) + (
+        f" ReMix (eta = {config.remix_eta}, c = {config.remix_smoothing}): the reference is the "
+        "random-sampler run of the same seed at its best validation loss "
+        f"({config.val_size:,} held-out samples at the base mixture), the DRO proxy runs "
+        f"{config.steps:,} steps on base-mixture batches, and the final model trains with the "
+        "averaged weights."
+        if with_remix
+        else ""
     )
 
 
@@ -1007,7 +1011,8 @@ def write_results(
         "## Samplers compared" if section == "main" else "## Schedule ablation",
         "",
         f"Command. Training took {compute_s / 60:.1f} min of wall time summed over its "
-        f"{n_runs} runs (ReMix runs include their DRO stage; one core, "
+        f"{n_runs} runs ({'ReMix runs include their DRO stage; ' if 'remix' in results else ''}"
+        "one core, "
         "`torch.set_num_threads(1)`, on a shared 2-core machine); "
         f"the invocation that wrote this section took {wall_s / 60:.1f} min and trained "
         f"{n_runs - n_cached} of them ({n_cached} were read from its run cache, with the time "
@@ -1015,7 +1020,7 @@ def write_results(
         "",
         f"```\n{command}\n```",
         "",
-        setup_text(config, seeds),
+        setup_text(config, seeds, with_remix="remix" in results),
         "",
         f"![accuracy]({prefix}_accuracy.png)",
         "",
