@@ -25,6 +25,7 @@ pub struct Schedule {
 
 #[pymethods]
 impl Schedule {
+    /// A fixed temperature `tau` (> 0).
     #[staticmethod]
     fn constant(tau: f64) -> PyResult<Self> {
         Ok(Self {
@@ -32,16 +33,19 @@ impl Schedule {
         })
     }
 
+    /// `start + (end - start) t`.
     #[staticmethod]
     fn linear(start: f64, end: f64) -> PyResult<Self> {
         Self::make(ScheduleKind::Linear, start, end)
     }
 
+    /// `start + (end - start)(1 - cos(pi t)) / 2` (the seed paper's, with 1 -> 5).
     #[staticmethod]
     fn cosine(start: f64, end: f64) -> PyResult<Self> {
         Self::make(ScheduleKind::Cosine, start, end)
     }
 
+    /// Geometric interpolation `start (end / start)^t`.
     #[staticmethod]
     fn exponential(start: f64, end: f64) -> PyResult<Self> {
         Self::make(ScheduleKind::Exponential, start, end)
@@ -136,6 +140,8 @@ pub struct TaskMixture {
 
 #[pymethods]
 impl TaskMixture {
+    /// p_i ∝ (w_i n_i)^(1/tau(t)): `tau` is a number, a `Schedule` or a spec such as
+    /// `"cosine:1:5"`; `base_weights` w_i default to 1 (e.g. per-dataset weights).
     #[staticmethod]
     #[pyo3(signature = (sizes, tau, base_weights=None))]
     fn temperature(
@@ -169,24 +175,30 @@ impl TaskMixture {
         Self::with_recipe(py, inner, "temperature", (n, sched_obj, w_obj))
     }
 
+    /// p_i ∝ n_i (temperature 1, "random" sampling of frames).
     #[staticmethod]
     fn proportional(py: Python<'_>, sizes: &Bound<'_, PyAny>) -> PyResult<Self> {
         let n = f64_vec(py, sizes, "sizes")?;
         Self::with_recipe(py, Mixture::proportional(&n).py()?, "proportional", (n,))
     }
 
+    /// The same probability for every task with data (size > 0).
     #[staticmethod]
     fn uniform(py: Python<'_>, sizes: &Bound<'_, PyAny>) -> PyResult<Self> {
         let n = f64_vec(py, sizes, "sizes")?;
         Self::with_recipe(py, Mixture::uniform(&n).py()?, "uniform", (n,))
     }
 
+    /// Explicit task weights (normalised), e.g. ReMix's or a hand-made mixture table.
     #[staticmethod]
     fn weights(py: Python<'_>, weights: &Bound<'_, PyAny>) -> PyResult<Self> {
         let w = f64_vec(py, weights, "weights")?;
         Self::with_recipe(py, Mixture::weights(&w).py()?, "weights", (w,))
     }
 
+    /// UniMax (Chung et al. 2023): `budget` samples spread as evenly as possible over tasks,
+    /// smallest first, at most `max_epochs` passes over any task; raises InvalidMixtureError when
+    /// the caps cannot absorb the budget.
     #[staticmethod]
     #[pyo3(signature = (sizes, budget, max_epochs))]
     fn unimax(
