@@ -214,6 +214,7 @@ class TemperatureSampledDataset(IterableDataset):
         self._start_step = 0
         self._next_step = 0
         self._worker_resume: Optional[Dict[str, int]] = None
+        self._layout: Optional[Any] = None
 
     # -- stream --------------------------------------------------------------------------
 
@@ -239,8 +240,11 @@ class TemperatureSampledDataset(IterableDataset):
         start, count = rank_slice(step, self.global_batch_size, self.world_size, self.rank)
         return self.sampler.sample(start, count)
 
-    def batch_arrays(self, step: int) -> Dict[str, np.ndarray]:
-        """Batch ``step`` of this rank as numpy arrays (random access; no iterator state)."""
+    def batch_arrays(
+        self, step: int, out: Optional[Mapping[str, np.ndarray]] = None
+    ) -> Dict[str, np.ndarray]:
+        """Batch ``step`` of this rank as numpy arrays (random access; no iterator state).
+        ``out``: arrays from an earlier batch to fill in place (see ``Store.gather``)."""
         drawn = self.sample_indices(step)
         threads = self.gather_threads
         if threads is None and get_worker_info() is not None:
@@ -251,11 +255,42 @@ class TemperatureSampledDataset(IterableDataset):
             features=self.features,
             episode_index=drawn["episode_index"],
             threads=threads,
+            out=out,
         )
+
+    def _batch_tensors(self, step: int) -> Dict[str, torch.Tensor]:
+        """The batch as tensors that are views of one storage: a DataLoader worker then ships
+        one shared-memory segment per batch instead of one per array (and pin_memory pins one)."""
+        if self._layout is None:
+            arrays = self.batch_arrays(step)
+            layout, offset = [], 0
+            for key, a in arrays.items():
+                offset = -(-offset // 64) * 64
+                torch_dtype = torch.from_numpy(np.empty(0, a.dtype)).dtype
+                layout.append((key, a.dtype, a.shape, offset, a.nbytes, torch_dtype))
+                offset += a.nbytes
+            self._layout = (layout, offset)
+            return {k: torch.from_numpy(v) for k, v in arrays.items()}
+        layout, total = self._layout
+        storage = torch.empty(total, dtype=torch.uint8)
+        raw = storage.numpy()
+        out = {
+            key: raw[off : off + n].view(dtype).reshape(shape)
+            for key, dtype, shape, off, n, _ in layout
+        }
+        arrays = self.batch_arrays(step, out=out)
+        batch = {}
+        for key, dtype, shape, off, n, torch_dtype in layout:
+            if arrays.get(key) is out[key]:
+                batch[key] = storage[off : off + n].view(torch_dtype).view(shape)
+        for key, value in arrays.items():
+            if key not in batch:  # replaced after the gather (e.g. normalised): its own storage
+                batch[key] = torch.from_numpy(value)
+        return batch
 
     def __iter__(self) -> Iterator[Dict[str, torch.Tensor]]:
         for step in self._steps():
-            batch = {k: torch.from_numpy(v) for k, v in self.batch_arrays(step).items()}
+            batch = self._batch_tensors(step)
             batch["step"] = torch.tensor(step, dtype=torch.int64)
             # Set before yielding: once the consumer holds batch `step`, it has step + 1.
             self._next_step = step + 1
