@@ -280,7 +280,7 @@ class TemperatureSampledDataset(IterableDataset):
         }
         arrays = self.batch_arrays(step, out=out)
         batch = {}
-        for key, dtype, shape, off, n, torch_dtype in layout:
+        for key, _, shape, off, n, torch_dtype in layout:
             if arrays.get(key) is out[key]:
                 batch[key] = storage[off : off + n].view(torch_dtype).view(shape)
         for key, value in arrays.items():
