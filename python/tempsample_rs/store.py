@@ -35,6 +35,7 @@ from tempsample_rs.errors import (
 
 __all__ = [
     "DEFAULT_SHARD_BYTES",
+    "DTYPES",
     "FORMAT_NAME",
     "FORMAT_VERSION",
     "Store",
@@ -51,7 +52,8 @@ DEFAULT_SHARD_BYTES: int = 256 << 20
 
 PathLike = Union[str, "os.PathLike[str]"]
 
-_DTYPES = (
+#: Feature dtypes a store holds (numpy names).
+DTYPES = (
     "float16",
     "float32",
     "float64",
@@ -218,10 +220,10 @@ class StoreWriter:
                         f"episode {episode} (task {task!r}): feature {name!r}: cannot convert to "
                         f"{want.name}: {exc}"
                     ) from None
-            if arr.dtype.name not in _DTYPES:
+            if arr.dtype.name not in DTYPES:
                 raise SchemaError(
                     f"episode {episode} (task {task!r}): feature {name!r}: dtype is {arr.dtype}, "
-                    f"expected {want.name if want is not None else 'one of ' + ', '.join(_DTYPES)}"
+                    f"expected {want.name if want is not None else 'one of ' + ', '.join(DTYPES)}"
                 )
             if arr.dtype.byteorder == ">":
                 arr = arr.astype(arr.dtype.newbyteorder("<"))

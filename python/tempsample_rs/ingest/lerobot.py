@@ -40,25 +40,13 @@ import numpy as np
 
 from tempsample_rs.errors import IngestError
 from tempsample_rs.ingest.combine import SourceEpisode, add_common_arguments, run_cli
+from tempsample_rs.store import DTYPES
 
 __all__ = ["LeRobotReader", "add_parser", "array_from_arrow", "open_reader", "run"]
 
 #: Columns the store regenerates itself; never imported as features.
 META_COLUMNS = ("index", "episode_index", "frame_index", "task_index")
-_NUMERIC = {
-    "float16",
-    "float32",
-    "float64",
-    "int8",
-    "int16",
-    "int32",
-    "int64",
-    "uint8",
-    "uint16",
-    "uint32",
-    "uint64",
-    "bool",
-}
+_NUMERIC = frozenset(DTYPES)
 _V2_DATA_PATH = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
 _V3_DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 

@@ -51,6 +51,7 @@ from tempsample_rs.ingest.tfrecord import (
     parse_record,
     read_records,
 )
+from tempsample_rs.store import DTYPES
 
 __all__ = ["INSTRUCTION_KEYS", "RLDSReader", "add_parser", "open_reader", "run"]
 
@@ -62,20 +63,7 @@ INSTRUCTION_KEYS = (
     "language_instruction_2",
 )
 _EPISODE_INSTRUCTION_KEYS = ("episode_metadata/language_instruction",)
-_NUMERIC = {
-    "float16",
-    "float32",
-    "float64",
-    "int8",
-    "int16",
-    "int32",
-    "int64",
-    "uint8",
-    "uint16",
-    "uint32",
-    "uint64",
-    "bool",
-}
+_NUMERIC = frozenset(DTYPES)
 _FILE_RE = re.compile(
     r"^(?P<ds>.+)-(?P<split>[^-.]+)\.(?:tfrecord|array_record)"
     r"(?:-(?P<shard>\d+)-of-(?P<num>\d+))?(?:\.gz)?$"
