@@ -1,0 +1,529 @@
+"""A small state-based behaviour-cloning policy trained through :class:`TemperatureSampledDataset`.
+
+The policy is an MLP: input = the last ``obs_horizon`` observations (flattened, normalised with the
+store's per-dimension mean / std) and a one-hot of the task; output = a chunk of ``chunk`` future
+actions (normalised the same way). The loss is L1 (or MSE) over the chunk, masked by
+``action_is_pad`` so windows that run past an episode's end do not teach "repeat the last action".
+At run time :class:`ChunkedPolicy` executes the first ``execute`` actions of a chunk and then
+re-plans from the newest observations (action chunking, as in ACT / Diffusion Policy).
+
+Training is CPU friendly (one thread is enough for the default 3 x 512 MLP) and checkpointable: a
+checkpoint holds the model, the optimiser and the dataset's sample-stream state together, so
+``train_policy(..., resume=True)`` continues bit for bit where the interrupted run stopped.
+
+Importing this module imports torch; ``tempsample_rs.sim`` (mujoco) is imported only by the
+evaluation helpers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Union
+
+import numpy as np
+import torch
+from torch import nn
+
+from tempsample_rs.errors import InvalidArgumentError, ResumeStateError, TempsampleError
+from tempsample_rs.store import Store
+
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "PolicyConfig",
+    "BCPolicy",
+    "ChunkedPolicy",
+    "AdamW",
+    "TrainResult",
+    "normalization_stats",
+    "train_policy",
+    "save_checkpoint",
+    "load_checkpoint",
+    "load_policy",
+    "evaluate_policy",
+]
+
+#: Value of a checkpoint's ``format`` key.
+CHECKPOINT_FORMAT = "tempsample_rs.policy/1"
+
+PathLike = Union[str, "os.PathLike[str]"]
+
+
+@dataclasses.dataclass
+class PolicyConfig:
+    """Model and training hyper-parameters.
+
+    Attributes:
+        obs_horizon: observations fed to the policy (the current one and ``obs_horizon - 1``
+            before it; at an episode start the first observation is repeated, as in training).
+        chunk: actions predicted per forward pass.
+        execute: actions of a chunk executed before re-planning (1 .. chunk).
+        hidden, layers: MLP width and number of hidden layers.
+        lr, weight_decay: AdamW; the learning rate warms up linearly over ``warmup_steps`` and
+            then follows a cosine to ``lr * final_lr_fraction``.
+        batch_size, steps: samples per step and training length in steps.
+        loss: ``"l1"`` or ``"mse"``.
+        obs_noise: std of Gaussian noise added to the normalised observations in training
+            (a cheap guard against compounding errors; 0 disables).
+    """
+
+    obs_horizon: int = 2
+    chunk: int = 16
+    execute: int = 8
+    hidden: int = 512
+    layers: int = 3
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    warmup_steps: int = 100
+    final_lr_fraction: float = 0.1
+    batch_size: int = 256
+    steps: int = 3000
+    loss: str = "l1"
+    obs_noise: float = 0.0
+
+    def validate(self) -> PolicyConfig:
+        for name in ("obs_horizon", "chunk", "execute", "hidden", "layers", "batch_size", "steps"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise InvalidArgumentError(f"PolicyConfig.{name} must be an int >= 1, got {v!r}")
+        if self.execute > self.chunk:
+            raise InvalidArgumentError(
+                f"PolicyConfig.execute = {self.execute} exceeds chunk = {self.chunk}"
+            )
+        if self.loss not in ("l1", "mse"):
+            raise InvalidArgumentError(
+                f"PolicyConfig.loss must be 'l1' or 'mse', got {self.loss!r}"
+            )
+        if not self.lr > 0 or self.warmup_steps < 0 or self.obs_noise < 0:
+            raise InvalidArgumentError("PolicyConfig: lr must be > 0, warmup and noise >= 0")
+        return self
+
+
+class BCPolicy(nn.Module):
+    """MLP from (observation history, task one-hot) to a normalised action chunk.
+
+    Args:
+        obs_dim, act_dim, num_tasks: sizes of one observation, one action and the task set.
+        config: the :class:`PolicyConfig` (``obs_horizon``, ``chunk``, ``hidden``, ``layers``).
+        stats: ``{"obs_mean", "obs_std", "act_mean", "act_std"}`` arrays (from
+            :func:`normalization_stats`); kept as buffers, so they travel in the state dict.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        num_tasks: int,
+        config: PolicyConfig,
+        stats: Optional[Mapping[str, np.ndarray]] = None,
+    ) -> None:
+        super().__init__()
+        self.obs_dim, self.act_dim, self.num_tasks = int(obs_dim), int(act_dim), int(num_tasks)
+        self.obs_horizon, self.chunk = config.obs_horizon, config.chunk
+        width = self.obs_horizon * self.obs_dim + self.num_tasks
+        blocks: List[nn.Module] = []
+        for _ in range(config.layers):
+            blocks += [nn.Linear(width, config.hidden), nn.LayerNorm(config.hidden), nn.GELU()]
+            width = config.hidden
+        blocks.append(nn.Linear(width, self.chunk * self.act_dim))
+        self.net = nn.Sequential(*blocks)
+        stats = stats or {}
+        for key, dim in (("obs", obs_dim), ("act", act_dim)):
+            mean = stats.get(f"{key}_mean", np.zeros(dim))
+            std = stats.get(f"{key}_std", np.ones(dim))
+            self.register_buffer(f"{key}_mean", torch.as_tensor(mean, dtype=torch.float32))
+            self.register_buffer(f"{key}_std", torch.as_tensor(std, dtype=torch.float32))
+
+    def normalize_obs(self, obs: torch.Tensor) -> torch.Tensor:
+        return (obs - self.obs_mean) / self.obs_std
+
+    def forward(self, obs_norm: torch.Tensor, task_index: torch.Tensor) -> torch.Tensor:
+        """``obs_norm`` [B, H, obs_dim] (normalised), ``task_index`` [B] -> [B, chunk, act_dim]."""
+        onehot = nn.functional.one_hot(task_index.long(), self.num_tasks).to(obs_norm.dtype)
+        x = torch.cat([obs_norm.flatten(1), onehot], dim=1)
+        return self.net(x).view(-1, self.chunk, self.act_dim)
+
+    @torch.inference_mode()
+    def predict(self, obs: torch.Tensor, task_index: torch.Tensor) -> torch.Tensor:
+        """Raw observations [B, H, obs_dim] -> raw (de-normalised) actions [B, chunk, act_dim]."""
+        return self(self.normalize_obs(obs), task_index) * self.act_std + self.act_mean
+
+
+def normalization_stats(
+    store: Store, obs_key: str = "observation.state", act_key: str = "action"
+) -> Dict[str, np.ndarray]:
+    """Per-dimension mean / std of observations and actions over every frame of the store.
+
+    Stds are floored (1e-2 for observations, 1e-3 for actions) so that a dimension that is
+    constant in the data (a fixture that never moves in these demos) is not blown up to huge
+    values by a small change at evaluation time.
+    """
+    sums: Dict[str, Any] = {}
+    n = store.num_frames
+    step = 1 << 16  # bounded memory for large stores
+    for start in range(0, n, step):
+        idx = np.arange(start, min(n, start + step))
+        batch = store.gather(idx, features=[obs_key, act_key])
+        for key in (obs_key, act_key):
+            x = batch[key].reshape(len(idx), -1).astype(np.float64)
+            s, s2 = sums.get(key, (0.0, 0.0))
+            sums[key] = (s + x.sum(0), s2 + (x * x).sum(0))
+    out: Dict[str, np.ndarray] = {}
+    for key, prefix, floor in ((obs_key, "obs", 1e-2), (act_key, "act", 1e-3)):
+        s, s2 = sums[key]
+        mean = s / n
+        std = np.sqrt(np.maximum(s2 / n - mean * mean, 0.0))
+        out[f"{prefix}_mean"] = mean.astype(np.float32)
+        out[f"{prefix}_std"] = np.maximum(std, floor).astype(np.float32)
+    return out
+
+
+class AdamW:
+    """AdamW (decoupled weight decay), the textbook update, in a dozen lines.
+
+    ``torch.optim`` is avoided on purpose: constructing any ``torch.optim`` optimiser imports
+    ``torch._dynamo``, which costs 10-15 s per process on a busy 2-core machine, paid again by
+    every evaluation or training process of the demo and the experiment.
+    """
+
+    def __init__(
+        self,
+        params: Any,
+        lr: float,
+        weight_decay: float = 0.0,
+        betas: tuple = (0.9, 0.999),
+        eps: float = 1e-8,
+    ) -> None:
+        self.params = [p for p in params if p.requires_grad]
+        self.lr, self.weight_decay, self.betas, self.eps = lr, weight_decay, betas, eps
+        self.t = 0
+        self.m = [torch.zeros_like(p) for p in self.params]
+        self.v = [torch.zeros_like(p) for p in self.params]
+
+    def zero_grad(self) -> None:
+        for p in self.params:
+            p.grad = None
+
+    @torch.no_grad()
+    def step(self) -> None:
+        self.t += 1
+        b1, b2 = self.betas
+        c1, c2 = 1 - b1**self.t, 1 - b2**self.t
+        for p, m, v in zip(self.params, self.m, self.v):
+            if p.grad is None:
+                continue
+            p.mul_(1 - self.lr * self.weight_decay)
+            m.mul_(b1).add_(p.grad, alpha=1 - b1)
+            v.mul_(b2).addcmul_(p.grad, p.grad, value=1 - b2)
+            p.addcdiv_(m, (v / c2).sqrt_().add_(self.eps), value=-self.lr / c1)
+
+    def state_dict(self) -> Dict[str, Any]:
+        return {"t": self.t, "m": [x.clone() for x in self.m], "v": [x.clone() for x in self.v]}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        if len(state["m"]) != len(self.params):
+            raise ResumeStateError("optimizer state does not match the model's parameters")
+        self.t = int(state["t"])
+        for dst, src in zip(self.m + self.v, list(state["m"]) + list(state["v"])):
+            dst.copy_(src)
+
+
+def _lr_at(step: int, config: PolicyConfig) -> float:
+    # A pure function of the step, so a resumed run needs no scheduler state.
+    if config.warmup_steps and step < config.warmup_steps:
+        return config.lr * (step + 1) / config.warmup_steps
+    span = max(1, config.steps - config.warmup_steps)
+    t = min(1.0, (step - config.warmup_steps) / span)
+    low = config.lr * config.final_lr_fraction
+    return low + (config.lr - low) * 0.5 * (1.0 + math.cos(math.pi * t))
+
+
+@dataclasses.dataclass
+class TrainResult:
+    """What :func:`train_policy` returns."""
+
+    model: BCPolicy
+    step: int
+    losses: List[float]  # mean loss per logging interval
+    seconds: float
+    checkpoint: Optional[str]
+
+
+def save_checkpoint(path: PathLike, payload: Mapping[str, Any]) -> None:
+    """``torch.save`` to a temporary name, fsync, rename: a reader never sees half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        torch.save(dict(payload), f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: PathLike) -> Dict[str, Any]:
+    """Read a checkpoint written by :func:`train_policy`; checks its format."""
+    try:
+        ckpt = torch.load(os.fspath(path), map_location="cpu", weights_only=False)
+    except FileNotFoundError:
+        raise InvalidArgumentError(f"checkpoint {path} does not exist") from None
+    except Exception as exc:
+        raise TempsampleError(f"cannot read checkpoint {path}: {exc}") from exc
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise InvalidArgumentError(
+            f"{path} is not a tempsample_rs policy checkpoint (format "
+            f"{ckpt.get('format') if isinstance(ckpt, dict) else type(ckpt).__name__!r}, "
+            f"expected {CHECKPOINT_FORMAT!r})"
+        )
+    return ckpt
+
+
+def _build_model(ckpt: Mapping[str, Any]) -> BCPolicy:
+    config = PolicyConfig(**ckpt["config"])
+    model = BCPolicy(ckpt["obs_dim"], ckpt["act_dim"], len(ckpt["task_names"]), config)
+    model.load_state_dict(ckpt["model"])
+    return model
+
+
+def load_policy(path: PathLike) -> ChunkedPolicy:
+    """A :class:`ChunkedPolicy` for the sim from a checkpoint file."""
+    ckpt = load_checkpoint(path)
+    model = _build_model(ckpt).eval()
+    return ChunkedPolicy(model, ckpt["task_names"], execute=ckpt["config"]["execute"])
+
+
+def train_policy(
+    store: Union[Store, PathLike],
+    mixture: Any,
+    config: Optional[PolicyConfig] = None,
+    *,
+    seed: int = 0,
+    checkpoint: Optional[PathLike] = None,
+    resume: bool = False,
+    checkpoint_every: int = 0,
+    stop_at: Optional[int] = None,
+    progress: bool = True,
+    desc: str = "training",
+    extra: Optional[Mapping[str, Any]] = None,
+    log_every: int = 100,
+) -> TrainResult:
+    """Train a :class:`BCPolicy` on a store with a task mixture.
+
+    Args:
+        store: the store (or its path) with ``observation.state`` and ``action`` features.
+        mixture: anything :class:`~tempsample_rs.torch.TemperatureSampledDataset` takes: a
+            ``TaskMixture``, a temperature, a ``Schedule`` or a spec such as ``"cosine:1:5"``.
+        config: hyper-parameters (default :class:`PolicyConfig`).
+        seed: seeds the model initialisation, the observation noise and the sample stream.
+        checkpoint: file to write (at the end, every ``checkpoint_every`` steps and at
+            ``stop_at``).
+        resume: continue from ``checkpoint`` if it exists (model, optimiser and sample stream
+            restored; the run then matches an uninterrupted one exactly).
+        stop_at: stop after this many steps (with a checkpoint) instead of ``config.steps``;
+            the schedule still spans ``config.steps``.
+        progress: tqdm progress bar.
+        extra: JSON-able fields stored in the checkpoint (e.g. the sampler's name).
+
+    Returns:
+        A :class:`TrainResult`.
+    """
+    from torch.utils.data import DataLoader
+    from tqdm.auto import tqdm
+
+    from tempsample_rs.torch import TemperatureSampledDataset
+
+    config = (config or PolicyConfig()).validate()
+    store = store if isinstance(store, Store) else Store.open(store)
+    for key in ("observation.state", "action"):
+        if key not in store.features:
+            raise InvalidArgumentError(
+                f"store {store.path} has no {key!r} feature (it has {sorted(store.features)})"
+            )
+    obs_dim = int(np.prod(store.features["observation.state"]["shape"]))
+    act_dim = int(np.prod(store.features["action"]["shape"]))
+    t0 = time.perf_counter()
+    ckpt_path = None if checkpoint is None else os.fspath(checkpoint)
+    saved = (
+        load_checkpoint(ckpt_path) if (resume and ckpt_path and Path(ckpt_path).exists()) else None
+    )
+
+    torch.manual_seed(seed)
+    stats = saved["stats"] if saved else normalization_stats(store)
+    model = BCPolicy(obs_dim, act_dim, store.num_tasks, config, stats)
+    optim = AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    ds = TemperatureSampledDataset(
+        store,
+        mixture,
+        batch_size=config.batch_size,
+        total_steps=config.steps,
+        seed=seed,
+        deltas={
+            "observation.state": list(range(1 - config.obs_horizon, 1)),
+            "action": list(range(config.chunk)),
+        },
+        features=["observation.state", "action"],
+    )
+    noise = torch.Generator().manual_seed(seed + 1)
+    losses: List[float] = []
+    step = 0
+    if saved:
+        if saved["config"] != dataclasses.asdict(config):
+            raise ResumeStateError(
+                f"checkpoint {ckpt_path} was trained with {saved['config']}, not {config}"
+            )
+        model.load_state_dict(saved["model"])
+        optim.load_state_dict(saved["optimizer"])
+        ds.load_state_dict(saved["data"])
+        noise.set_state(saved["noise_rng"])
+        step = int(saved["step"])
+        losses = list(saved.get("losses", []))
+    end = config.steps if stop_at is None else min(config.steps, int(stop_at))
+
+    def payload(at: int) -> Dict[str, Any]:
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "config": dataclasses.asdict(config),
+            "obs_dim": obs_dim,
+            "act_dim": act_dim,
+            "task_names": list(store.task_names),
+            "task_instructions": list(store.task_instructions),
+            "stats": stats,
+            "model": model.state_dict(),
+            "optimizer": optim.state_dict(),
+            "data": ds.state_dict(at),
+            "noise_rng": noise.get_state(),
+            "step": at,
+            "losses": losses,
+            "seed": seed,
+            "mixture": ds.mixture.describe(),
+            "extra": dict(extra or {}),
+        }
+
+    model.train()
+    bar = tqdm(total=end, initial=step, desc=desc, unit="step", disable=not progress, leave=False)
+    window: List[float] = []
+    # num_workers=0: gathers are ~1 ms, and the dataset's state_dict is then exact.
+    loader = DataLoader(ds, batch_size=None, num_workers=0)
+    if step < end:
+        for batch in loader:
+            step = int(batch["step"])
+            optim.lr = _lr_at(step, config)
+            obs = model.normalize_obs(batch["observation.state"])
+            if config.obs_noise > 0:
+                obs = obs + config.obs_noise * torch.randn(obs.shape, generator=noise)
+            target = (batch["action"] - model.act_mean) / model.act_std
+            pred = model(obs, batch["task_index"])
+            err = (pred - target).abs() if config.loss == "l1" else (pred - target) ** 2
+            mask = (~batch["action_is_pad"]).to(err.dtype).unsqueeze(-1)
+            loss = (err * mask).sum() / (mask.sum() * act_dim).clamp_min(1.0)
+            optim.zero_grad()
+            loss.backward()
+            optim.step()
+            window.append(float(loss.detach()))
+            step += 1
+            bar.update(1)
+            if len(window) == log_every or step == end:
+                losses.append(float(np.mean(window)))
+                bar.set_postfix(loss=f"{losses[-1]:.4f}")
+                window = []
+            if ckpt_path and checkpoint_every and step % checkpoint_every == 0 and step < end:
+                save_checkpoint(ckpt_path, payload(step))
+            if step >= end:
+                break
+    bar.close()
+    if ckpt_path:
+        save_checkpoint(ckpt_path, payload(step))
+    model.eval()
+    return TrainResult(model, step, losses, time.perf_counter() - t0, ckpt_path)
+
+
+class ChunkedPolicy:
+    """A sim policy ``(obs, task_index) -> action`` from a :class:`BCPolicy`.
+
+    Keeps the observation history (the first observation repeated at an episode start, as the
+    dataset pads), predicts a chunk, executes its first ``execute`` actions, then re-plans.
+    ``reset()`` starts a new episode.
+
+    Args:
+        model: the trained policy.
+        task_names: the model's task names (its one-hot order, i.e. the store's task order).
+        execute: actions executed per chunk.
+        index_names: the names of the caller's task indices (default: the sim's ``TASK_NAMES``,
+            so ``task_index`` is the sim's index; the store may order its tasks differently).
+    """
+
+    def __init__(
+        self,
+        model: BCPolicy,
+        task_names: Sequence[str],
+        execute: int,
+        index_names: Optional[Sequence[str]] = None,
+    ) -> None:
+        if index_names is None:
+            from tempsample_rs.sim.tasks import TASK_NAMES
+
+            index_names = TASK_NAMES
+        self.model = model.eval()
+        self.task_names = list(task_names)
+        self.execute = int(execute)
+        position = {n: i for i, n in enumerate(self.task_names)}
+        self._to_model = {i: position.get(n) for i, n in enumerate(index_names)}
+        self.reset()
+
+    def reset(self) -> None:
+        self._history: deque = deque(maxlen=self.model.obs_horizon)
+        self._queue: deque = deque()
+
+    def __call__(self, obs: np.ndarray, task_index: int) -> np.ndarray:
+        obs = np.asarray(obs, dtype=np.float32)
+        if not self._history:
+            self._history.extend([obs] * self.model.obs_horizon)
+        else:
+            self._history.append(obs)
+        if not self._queue:
+            k = self._to_model.get(int(task_index))
+            if k is None:
+                raise InvalidArgumentError(
+                    f"task index {task_index} is not a task this policy was trained on "
+                    f"({', '.join(self.task_names)})"
+                )
+            hist = torch.from_numpy(np.stack(self._history))[None]
+            chunk = self.model.predict(hist, torch.tensor([k]))[0].numpy()
+            self._queue.extend(chunk[: self.execute])
+        return self._queue.popleft()
+
+
+def evaluate_policy(
+    policy: Union[PathLike, ChunkedPolicy],
+    tasks: Sequence[str],
+    episodes: int,
+    seed: Optional[int] = None,
+    *,
+    progress: Optional[Callable[[str, float], None]] = None,
+) -> Dict[str, Dict[str, Any]]:
+    """Success of a policy on sim tasks: ``{task: {"successes", "episodes", "rate", "lengths"}}``.
+
+    Episode k of every task starts from ``seed + k`` (default ``EVAL_SEED``), the same initial
+    states for every policy.
+    """
+    from tempsample_rs.sim.rollout import EVAL_SEED, evaluate
+
+    run = load_policy(policy) if not isinstance(policy, ChunkedPolicy) else policy
+    out: Dict[str, Dict[str, Any]] = {}
+    for task in tasks:
+        rate, eps = evaluate(
+            run, task, episodes, EVAL_SEED if seed is None else seed, return_episodes=True
+        )
+        out[task] = {
+            "successes": int(sum(e["success"] for e in eps)),
+            "episodes": int(episodes),
+            "rate": float(rate),
+            "lengths": [int(e["length"]) for e in eps],
+        }
+        if progress is not None:
+            progress(task, float(rate))
+    return out
