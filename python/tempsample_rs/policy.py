@@ -310,6 +310,7 @@ def train_policy(
     desc: str = "training",
     extra: Optional[Mapping[str, Any]] = None,
     log_every: int = 100,
+    on_log: Optional[Callable[[int, float], None]] = None,
 ) -> TrainResult:
     """Train a :class:`BCPolicy` on a store with a task mixture.
 
@@ -327,6 +328,8 @@ def train_policy(
             the schedule still spans ``config.steps``.
         progress: tqdm progress bar.
         extra: JSON-able fields stored in the checkpoint (e.g. the sampler's name).
+        log_every: steps per entry of ``losses`` (the mean loss of the interval).
+        on_log: called as ``on_log(step, mean_loss)`` after each logging interval.
 
     Returns:
         A :class:`TrainResult`.
@@ -430,6 +433,8 @@ def train_policy(
                 losses.append(float(np.mean(window)))
                 bar.set_postfix(loss=f"{losses[-1]:.4f}")
                 window = []
+                if on_log is not None:
+                    on_log(step, losses[-1])
             if ckpt_path and checkpoint_every and step % checkpoint_every == 0 and step < end:
                 save_checkpoint(ckpt_path, payload(step))
             if step >= end:

@@ -1,74 +1,103 @@
-"""``tempsample demo``: the main job on built-in data, no downloads."""
+"""``tempsample demo``: the whole pipeline on the simulated Franka Panda, in a few minutes, offline.
+
+Scripted experts record an imbalanced set of MCAP demos (many pick-and-place, few of the other
+tasks) -> ``ingest mcap`` builds a store -> two BC policies are trained through
+``TemperatureSampledDataset`` with the same budget, one sampling frames at random (tau = 1), one
+with the paper's cosine warming schedule (tau 1 -> 5) -> both are rolled out in the sim -> the
+per-task success table. A reduced version of ``tempsample experiment panda`` (fewer demos, steps,
+seeds and episodes); everything goes under ``--out`` (default ``runs/demo``), nothing is
+downloaded. Re-running reuses what is there (``--fresh`` starts over).
+"""
 
 from __future__ import annotations
 
 import argparse
+import shutil
+import sys
 import time
 
-import numpy as np
+__all__ = ["add_parser", "run"]
 
-from tempsample_rs._core import IndexSampler, TaskMixture
-from tempsample_rs.mixtures import task_sizes
-from tempsample_rs.planning import format_plan, plan
 
-# An imbalanced collection shaped like the seed paper's: pick-and-place dominates.
-DEMO_TASKS = [
-    ("pick_place_goal", 200),
-    ("pick_place_bin", 200),
-    ("stack_on_puck", 200),
-    ("push_puck", 10),
-    ("press_button", 10),
-    ("open_drawer", 10),
-    ("close_drawer", 10),
-]
+def _defaults():
+    from tempsample_rs.experiments.panda import PandaConfig
+
+    # Sized for <= ~5 minutes on a 2-core machine: 50 / 5 demos keeps the 10:1 imbalance of the
+    # full experiment's 200 / 10 at a quarter of the recording time.
+    return PandaConfig(
+        demos_high=50,
+        demos_low=5,
+        samplers=("random", "cosine_warm"),
+        seeds=(0,),
+        episodes=10,
+        steps=2000,
+    )
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
+    from tempsample_rs.experiments.panda import add_config_args
+
     p = sub.add_parser(
         "demo",
-        help="run the built-in demonstration (no downloads)",
-        description="Temperature sampling on a built-in imbalanced collection.",
+        help="the whole pipeline on the simulated Panda in minutes (no downloads)",
+        description=__doc__.split("\n\n")[0],
     )
-    p.add_argument("--steps", type=int, default=2000, help="training steps (default 2000)")
-    p.add_argument("--batch-size", type=int, default=256)
-    p.add_argument("--seed", type=int, default=0)
+    add_config_args(p, _defaults())
+    p.add_argument("--out", default="runs/demo", help="work dir (default runs/demo)")
+    p.add_argument("--fresh", action="store_true", help="delete --out first")
     p.set_defaults(func=run)
 
 
-def synthetic_table(seed: int):
-    rng = np.random.default_rng(seed)
-    lengths, tasks = [], []
-    for t, (_, demos) in enumerate(DEMO_TASKS):
-        lengths += list(rng.integers(60, 140, size=demos))
-        tasks += [t] * demos
-    return np.array(lengths), np.array(tasks)
-
-
 def run(args: argparse.Namespace) -> int:
-    names = [n for n, _ in DEMO_TASKS]
-    lengths, tasks = synthetic_table(args.seed)
-    sizes = task_sizes(lengths, tasks)
-    total = args.steps * args.batch_size
-    print(f"{len(lengths)} episodes, {lengths.sum()} frames over {len(names)} tasks")
-    print(f"training: {args.steps} steps x batch {args.batch_size}\n")
-    for label, mixture in [
-        ("random (tau = 1)", TaskMixture.proportional(sizes)),
-        ("cosine warming 1 -> 5", TaskMixture.temperature(sizes, "cosine:1:5")),
-    ]:
-        sampler = IndexSampler(lengths, tasks, mixture, total, seed=args.seed)
-        t0 = time.perf_counter()
-        drawn = sampler.sample(0, total)
-        dt = time.perf_counter() - t0
-        seen = np.bincount(drawn["task_index"], minlength=len(names))
-        distinct = [
-            len(np.unique(drawn["index"][drawn["task_index"] == t])) for t in range(len(names))
-        ]
-        print(f"== {label}: {total} samples drawn in {dt * 1e3:.1f} ms")
-        print(format_plan(plan(sizes, mixture, total), names, sizes))
-        print("realised share: " + ", ".join(f"{n}={s / total:.3f}" for n, s in zip(names, seen)))
-        print(
-            "distinct frames seen / task frames: "
-            + ", ".join(f"{n}={d}/{s}" for n, d, s in zip(names, distinct, sizes))
-            + "\n"
-        )
+    from tempsample_rs.experiments.panda import (
+        command_line,
+        config_from_args,
+        format_table,
+        run_panda_experiment,
+        summarize,
+        write_results,
+    )
+
+    t0 = time.perf_counter()
+    config = config_from_args(args)
+    if args.fresh:
+        shutil.rmtree(args.out, ignore_errors=True)
+    counts = config.demo_counts()
+    print(
+        "tempsample demo: imbalanced multi-task BC on the MuJoCo Franka Panda\n"
+        f"  demos: {', '.join(f'{t}={n}' for t, n in counts.items())}\n"
+        f"  samplers: {', '.join(config.samplers)}; {config.steps} steps x batch "
+        f"{config.batch_size}; seeds {', '.join(map(str, config.seeds))}; {config.episodes} "
+        f"evaluation episodes per task\n  work dir: {args.out}",
+        flush=True,
+    )
+    import torch
+
+    torch.set_num_threads(1)
+    results = run_panda_experiment(config, args.out, workers=args.workers, progress=not args.quiet)
+    wall = time.perf_counter() - t0
+    extra = [] if args.out == "runs/demo" else ["--out", args.out]
+    command = command_line("tempsample demo", config, _defaults(), extra)
+    page = write_results(
+        results,
+        args.out,
+        command,
+        wall,
+        name="results",
+        title="tempsample demo: random vs cosine-warming sampling on the Panda (reduced scale)",
+        note="A reduced-scale run (few demos, steps, seeds, episodes): expect wide intervals. "
+        "The full comparison is `tempsample experiment panda` (docs/results/panda.md).",
+    )
+    print("\nsuccess rate (%) per task, [Wilson 95% interval]:\n")
+    print(format_table(results, markdown=False))
+    summary = summarize(results)
+    for s, e in summary.items():
+        parts = [f"{g}-resource {_rate(e[g])}" for g in ("high", "low") if e[g] is not None]
+        print(f"  {s}: " + ", ".join(parts))
+    print(f"\nwrote {page} (and results.png) in {wall:.0f} s", file=sys.stderr)
     return 0
+
+
+def _rate(cell) -> str:
+    s, n, lo, hi = cell
+    return f"{100 * s / n:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]"

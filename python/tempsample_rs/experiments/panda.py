@@ -1,0 +1,949 @@
+"""The imbalanced behaviour-cloning experiment on the MuJoCo Franka Panda (``tempsample experiment
+panda``), and the engine of ``tempsample demo``.
+
+Pipeline, end to end through the library: scripted experts record MCAP demos (many for the three
+pick-and-place tasks, few for the four others) -> ``ingest mcap`` builds a store -> one BC policy
+per (sampler, seed) is trained through :class:`~tempsample_rs.torch.TemperatureSampledDataset`
+with the same budget (steps x batch) -> every policy is rolled out on the same evaluation seeds ->
+per-task success with Wilson 95% intervals, high- / low-resource means, a Markdown page and a PNG.
+
+Everything is cached under ``cache_dir``: demos (``demos/``, reused across runs; a larger demo
+count records only the missing seeds), stores (``stores/<key>``), and each finished run
+(``runs/<sampler>_seed<s>_<key>.json`` + checkpoint), so an interrupted experiment resumes and a
+re-run with the same setup only rewrites the page. Runs go to a pool of worker processes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import platform
+import re
+import shlex
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
+
+import numpy as np
+
+from tempsample_rs.errors import InvalidArgumentError
+
+__all__ = [
+    "SAMPLERS",
+    "MAIN_SAMPLERS",
+    "PandaConfig",
+    "build_mixture",
+    "wilson_interval",
+    "ensure_demos",
+    "ensure_store",
+    "run_panda_experiment",
+    "summarize",
+    "format_table",
+    "write_results",
+    "add_parser",
+]
+
+#: Samplers compared, name -> description (all get the same steps x batch budget).
+SAMPLERS: Dict[str, str] = {
+    "random": "tau = 1: frames drawn in proportion to task size (the usual default)",
+    "tau5": "fixed tau = 5",
+    "uniform": "uniform over tasks (tau -> infinity)",
+    "unimax": "UniMax: uniform budget, at most N epochs per task, rest to the large tasks",
+    "cosine_warm": "cosine warming tau 1 -> 5 (the paper's schedule)",
+    "cosine_decay": "cosine decay tau 5 -> 1",
+}
+MAIN_SAMPLERS: Tuple[str, ...] = tuple(SAMPLERS)
+_RUN_FORMAT = "tempsample_rs.experiments.panda.run/1"
+
+
+@dataclasses.dataclass
+class PandaConfig:
+    """The experiment's setup.
+
+    Attributes:
+        tasks: sim task names (default all seven).
+        demos_high, demos_low: demonstrations per high-resource (pick-and-place) and per
+            low-resource task.
+        samplers: names from :data:`SAMPLERS`.
+        seeds: training seeds (model init, noise, sample stream).
+        episodes: evaluation episodes per task per seed (seeds ``eval_seed + k``).
+        unimax_epochs: UniMax's cap on epochs per task.
+        demo_seed: first demo seed.
+        steps, batch_size, hidden, layers, chunk, execute, lr, obs_noise: the policy's
+            :class:`~tempsample_rs.policy.PolicyConfig` fields.
+    """
+
+    tasks: Tuple[str, ...] = (
+        "pick_place_goal",
+        "pick_place_bin",
+        "stack_on_puck",
+        "push_puck",
+        "press_button",
+        "open_drawer",
+        "close_drawer",
+    )
+    demos_high: int = 200
+    demos_low: int = 10
+    samplers: Tuple[str, ...] = MAIN_SAMPLERS
+    seeds: Tuple[int, ...] = (0, 1, 2)
+    episodes: int = 20
+    eval_seed: int = 1_000_000
+    unimax_epochs: float = 100.0
+    demo_seed: int = 0
+    steps: int = 3000
+    batch_size: int = 128
+    hidden: int = 256
+    layers: int = 3
+    chunk: int = 16
+    execute: int = 8
+    lr: float = 1e-3
+    obs_noise: float = 0.0
+
+    def policy_config(self) -> Any:
+        from tempsample_rs.policy import PolicyConfig
+
+        return PolicyConfig(
+            steps=self.steps,
+            batch_size=self.batch_size,
+            hidden=self.hidden,
+            layers=self.layers,
+            chunk=self.chunk,
+            execute=self.execute,
+            lr=self.lr,
+            obs_noise=self.obs_noise,
+        ).validate()
+
+    def demo_counts(self) -> Dict[str, int]:
+        from tempsample_rs.sim.tasks import get_task
+
+        return {
+            t: (self.demos_high if get_task(t).high_resource else self.demos_low)
+            for t in self.tasks
+        }
+
+    def validate(self) -> PandaConfig:
+        from tempsample_rs.sim.tasks import get_task
+
+        if not self.tasks:
+            raise InvalidArgumentError("tasks must not be empty")
+        for t in self.tasks:
+            get_task(t)
+        for s in self.samplers:
+            if s not in SAMPLERS:
+                raise InvalidArgumentError(
+                    f"unknown sampler {s!r}; expected some of {', '.join(SAMPLERS)}"
+                )
+        if not self.seeds:
+            raise InvalidArgumentError("seeds must not be empty")
+        if self.episodes < 1 or self.demos_high < 1 or self.demos_low < 1:
+            raise InvalidArgumentError("episodes and demo counts must be >= 1")
+        self.policy_config()
+        return self
+
+
+def build_mixture(name: str, sizes: Sequence[int], budget: int, unimax_epochs: float) -> Any:
+    """The :class:`~tempsample_rs.TaskMixture` of a sampler over task sizes (frames)."""
+    from tempsample_rs._core import TaskMixture
+
+    sizes = np.asarray(sizes, dtype=np.int64)
+    if name == "random":
+        return TaskMixture.proportional(sizes)
+    if name == "tau5":
+        return TaskMixture.temperature(sizes, 5.0)
+    if name == "uniform":
+        return TaskMixture.uniform(sizes)
+    if name == "unimax":
+        return TaskMixture.unimax(sizes, float(budget), float(unimax_epochs))
+    if name == "cosine_warm":
+        return TaskMixture.temperature(sizes, "cosine:1:5")
+    if name == "cosine_decay":
+        return TaskMixture.temperature(sizes, "cosine:5:1")
+    raise InvalidArgumentError(f"unknown sampler {name!r}; expected one of {', '.join(SAMPLERS)}")
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> Tuple[float, float]:
+    """Wilson score interval of a binomial proportion (95% for z = 1.96)."""
+    if n <= 0:
+        return (0.0, 1.0)
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def _digest(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
+# -- workers --------------------------------------------------------------------------------------
+
+_QUEUE: Any = None  # progress queue of a worker process (set by the pool initializer)
+
+
+def _worker_init(queue: Any) -> None:
+    global _QUEUE
+    _QUEUE = queue
+    import torch
+
+    torch.set_num_threads(1)  # one process per core; threads would only fight over them
+
+
+def _report(msg: Tuple[Any, ...]) -> None:
+    if _QUEUE is not None:
+        _QUEUE.put(msg)
+
+
+def _record_job(task: str, count: int, seed: int, demo_dir: str) -> int:
+    from tempsample_rs.sim.record import record_demos
+
+    done = 0
+    s = seed
+    while done < count:
+        # A few episodes per call: the parent's progress bar moves, the env is built rarely.
+        n = min(5, count - done)
+        res = record_demos({task: n}, demo_dir, seed=s, progress=False)
+        s = res[-1]["seed"] + 1
+        done += n
+        _report(("demo", n))
+    return done
+
+
+def _run_job(spec: Dict[str, Any]) -> Dict[str, Any]:
+    """Train one (sampler, seed) policy and evaluate it; writes and returns the run record."""
+    import torch
+
+    from tempsample_rs.mixtures import task_sizes
+    from tempsample_rs.policy import PolicyConfig, evaluate_policy, train_policy
+    from tempsample_rs.store import Store
+
+    torch.set_num_threads(1)
+    store = Store.open(spec["store"])
+    config = PolicyConfig(**spec["policy"])
+    sizes = task_sizes(store.episode_lengths, store.episode_tasks, "frames", store.num_tasks)
+    mixture = build_mixture(
+        spec["sampler"], sizes, config.steps * config.batch_size, spec["unimax_epochs"]
+    )
+    label = f"{spec['sampler']}/s{spec['seed']}"
+    last = [0]
+
+    def on_log(step: int, loss: float) -> None:
+        _report(("train", step - last[0], label, loss))
+        last[0] = step
+
+    result = train_policy(
+        store,
+        mixture,
+        config,
+        seed=spec["seed"],
+        checkpoint=spec["checkpoint"],
+        resume=True,  # an interrupted run continues from its last checkpoint
+        checkpoint_every=max(500, config.steps // 4),
+        progress=False,
+        log_every=50,
+        on_log=on_log,
+        extra={"sampler": spec["sampler"]},
+    )
+    t0 = time.perf_counter()
+    per_task = evaluate_policy(
+        spec["checkpoint"],
+        spec["tasks"],
+        spec["episodes"],
+        spec["eval_seed"],
+        progress=lambda task, rate: _report(("eval", spec["episodes"], label, task)),
+    )
+    record = {
+        "format": _RUN_FORMAT,
+        "sampler": spec["sampler"],
+        "seed": spec["seed"],
+        "key": spec["key"],
+        "per_task": per_task,
+        "train_seconds": result.seconds,
+        "eval_seconds": time.perf_counter() - t0,
+        "final_loss": result.losses[-1] if result.losses else None,
+        "losses": result.losses,
+        "mixture": mixture.describe(),
+    }
+    tmp = spec["record"] + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(record, f)
+    os.replace(tmp, spec["record"])
+    return record
+
+
+class _Pool:
+    """A process pool with a progress queue, or in-process execution for ``workers <= 1``."""
+
+    def __init__(self, workers: int) -> None:
+        self.workers = workers
+        self.executor: Any = None
+        self.queue: Any = None
+        if workers > 1:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            # fork: the children inherit torch and mujoco already imported (an import of torch
+            # alone takes 10+ s on a busy 2-core machine); nothing here has started threads yet.
+            method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+            ctx = mp.get_context(method)
+            self.queue = ctx.Queue()
+            self.executor = ProcessPoolExecutor(
+                workers, mp_context=ctx, initializer=_worker_init, initargs=(self.queue,)
+            )
+
+    def map(
+        self, fn: Callable, jobs: Sequence[Tuple[Any, ...]], on_msg: Callable, on_done: Callable
+    ) -> List[Any]:
+        global _QUEUE
+        if self.executor is None:
+            results = []
+            _QUEUE = _Inline(on_msg)
+            try:
+                for job in jobs:
+                    results.append(fn(*job))
+                    on_done(results[-1])
+            finally:
+                _QUEUE = None
+            return results
+        import queue as _queue
+
+        futures = [self.executor.submit(fn, *job) for job in jobs]
+        pending = set(futures)
+        while pending:
+            try:
+                on_msg(self.queue.get(timeout=0.2))
+            except _queue.Empty:
+                pass
+            for fut in [f for f in pending if f.done()]:
+                pending.discard(fut)
+                on_done(fut.result())  # re-raises a worker's exception here
+        while True:
+            try:
+                on_msg(self.queue.get_nowait())
+            except _queue.Empty:
+                break
+        return [f.result() for f in futures]
+
+    def close(self) -> None:
+        if self.executor is not None:
+            self.executor.shutdown(cancel_futures=True)
+
+
+class _Inline:
+    def __init__(self, fn: Callable) -> None:
+        self.put = fn
+
+
+# -- data -----------------------------------------------------------------------------------------
+
+_DEMO_NAME = re.compile(r"^(?P<task>[a-z_]+)_seed(?P<seed>\d+)\.mcap$")
+
+
+def _existing_demos(demo_dir: Path, task: str, first_seed: int) -> List[Tuple[int, Path]]:
+    found = []
+    for p in demo_dir.glob(f"{task}_seed*.mcap"):
+        m = _DEMO_NAME.match(p.name)
+        if m and m.group("task") == task and int(m.group("seed")) >= first_seed:
+            found.append((int(m.group("seed")), p))
+    return sorted(found)
+
+
+def ensure_demos(
+    demo_dir: os.PathLike | str,
+    counts: Mapping[str, int],
+    first_seed: int = 0,
+    pool: Optional[_Pool] = None,
+    progress: bool = True,
+) -> List[str]:
+    """The first ``counts[task]`` demo files of each task in ``demo_dir``, recording missing ones.
+
+    Files are ``<task>_seed<seed>.mcap`` as ``record_demos`` writes them; the cache is reused
+    across experiments (a larger count records only the seeds after the last one present).
+    """
+    from tqdm.auto import tqdm
+
+    demo_dir = Path(demo_dir)
+    demo_dir.mkdir(parents=True, exist_ok=True)
+    jobs = []
+    for task, n in counts.items():
+        have = _existing_demos(demo_dir, task, first_seed)
+        if len(have) < n:
+            start = have[-1][0] + 1 if have else first_seed
+            jobs.append((task, n - len(have), start, str(demo_dir)))
+    if jobs:
+        # Long tasks first so two workers finish together.
+        jobs.sort(key=lambda j: -j[1])
+        bar = tqdm(
+            total=sum(j[1] for j in jobs), desc="recording demos", unit="ep", disable=not progress
+        )
+        (pool or _Pool(1)).map(
+            _record_job, jobs, on_msg=lambda m: bar.update(m[1]), on_done=lambda r: None
+        )
+        bar.close()
+    files: List[str] = []
+    for task, n in counts.items():
+        have = _existing_demos(demo_dir, task, first_seed)[:n]
+        if len(have) < n:
+            raise RuntimeError(f"only {len(have)} of {n} {task} demos in {demo_dir}")
+        files += [str(p) for _, p in have]
+    return sorted(files)
+
+
+def ensure_store(files: Sequence[str], stores_dir: os.PathLike | str, progress: bool = True) -> str:
+    """A store ingested (``ingest mcap``, default mapping) from ``files``, cached by file list."""
+    from tempsample_rs.ingest.mcap import ingest_mcap
+
+    key = _digest([(os.path.basename(f), os.path.getsize(f)) for f in sorted(files)])
+    path = Path(stores_dir) / key
+    if not (path / "manifest.json").exists():
+        summary = ingest_mcap(sorted(files), path, overwrite=True, strict=True, progress=progress)
+        if progress:
+            print(summary.format().splitlines()[0], file=sys.stderr)
+    return str(path)
+
+
+# -- the experiment -------------------------------------------------------------------------------
+
+
+def run_panda_experiment(
+    config: PandaConfig,
+    cache_dir: os.PathLike | str = "runs/panda",
+    *,
+    workers: int = 2,
+    progress: bool = True,
+    log: Optional[Callable[[str], None]] = None,
+) -> Dict[str, Any]:
+    """Record (or reuse) demos, ingest, train and evaluate every (sampler, seed) of ``config``.
+
+    Returns ``{"config", "store", "data": {task: {"demos", "frames"}}, "runs": [run records],
+    "cached": number of runs reused, "seconds"}``.
+    """
+    from tqdm.auto import tqdm
+
+    import tempsample_rs.sim  # noqa: F401  (imported before forking the workers)
+    import tempsample_rs.torch  # noqa: F401
+    from tempsample_rs.store import Store
+
+    config.validate()
+    t0 = time.perf_counter()
+    log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
+    cache = Path(cache_dir)
+    pool = _Pool(workers)
+    try:
+        counts = config.demo_counts()
+        files = ensure_demos(cache / "demos", counts, config.demo_seed, pool, progress)
+        store_path = ensure_store(files, cache / "stores", progress)
+        store = Store.open(store_path)
+        data = {}
+        for t, name in enumerate(store.task_names):
+            mask = store.episode_tasks == t
+            data[name] = {
+                "demos": int(mask.sum()),
+                "frames": int(store.episode_lengths[mask].sum()),
+            }
+        log(
+            f"store {store_path}: {store.num_episodes} episodes, {store.num_frames} frames "
+            f"({time.perf_counter() - t0:.0f} s)"
+        )
+        policy = dataclasses.asdict(config.policy_config())
+        run_dir = cache / "runs"
+        run_dir.mkdir(parents=True, exist_ok=True)
+        records: List[Dict[str, Any]] = []
+        jobs = []
+        for sampler in config.samplers:
+            for seed in config.seeds:
+                key = _digest(
+                    {
+                        "store": os.path.basename(store_path),
+                        "sampler": sampler,
+                        "seed": seed,
+                        "policy": policy,
+                        "unimax_epochs": config.unimax_epochs if sampler == "unimax" else None,
+                        "tasks": list(config.tasks),
+                        "episodes": config.episodes,
+                        "eval_seed": config.eval_seed,
+                    }
+                )
+                stem = run_dir / f"{sampler}_seed{seed}_{key}"
+                spec = {
+                    "store": store_path,
+                    "sampler": sampler,
+                    "seed": seed,
+                    "policy": policy,
+                    "unimax_epochs": config.unimax_epochs,
+                    "tasks": list(config.tasks),
+                    "episodes": config.episodes,
+                    "eval_seed": config.eval_seed,
+                    "key": key,
+                    "checkpoint": str(stem) + ".pt",
+                    "record": str(stem) + ".json",
+                }
+                if os.path.exists(spec["record"]):
+                    with open(spec["record"]) as f:
+                        records.append(json.load(f))
+                else:
+                    jobs.append((spec,))
+        cached = len(records)
+        if cached:
+            log(f"reusing {cached} finished run(s) from {run_dir}")
+        if jobs:
+            n_train = len(jobs) * config.steps
+            n_eval = len(jobs) * len(config.tasks) * config.episodes
+            tbar = tqdm(total=n_train, desc="training", unit="step", disable=not progress)
+            ebar = tqdm(total=n_eval, desc="evaluating", unit="ep", disable=not progress)
+
+            def on_msg(msg: Tuple[Any, ...]) -> None:
+                if msg[0] == "train":
+                    tbar.update(msg[1])
+                    tbar.set_postfix(run=msg[2], loss=f"{msg[3]:.3f}")
+                elif msg[0] == "eval":
+                    ebar.update(msg[1])
+                    ebar.set_postfix(run=msg[2], task=msg[3])
+
+            def on_done(rec: Dict[str, Any]) -> None:
+                rates = [v["rate"] for v in rec["per_task"].values()]
+                tbar.clear()
+                log(
+                    f"finished {rec['sampler']} seed {rec['seed']}: mean success "
+                    f"{np.mean(rates):.0%} (train {rec['train_seconds']:.0f} s, eval "
+                    f"{rec['eval_seconds']:.0f} s; {time.perf_counter() - t0:.0f} s elapsed)"
+                )
+
+            records += pool.map(_run_job, jobs, on_msg, on_done)
+            tbar.close()
+            ebar.close()
+    finally:
+        pool.close()
+    order = {
+        (s, d): i for i, (s, d) in enumerate((s, d) for s in config.samplers for d in config.seeds)
+    }
+    records.sort(key=lambda r: order[(r["sampler"], r["seed"])])
+    return {
+        "config": dataclasses.asdict(config),
+        "store": store_path,
+        "data": data,
+        "runs": records,
+        "cached": cached,
+        "seconds": time.perf_counter() - t0,
+    }
+
+
+# -- reporting ------------------------------------------------------------------------------------
+
+
+def summarize(results: Mapping[str, Any]) -> Dict[str, Dict[str, Any]]:
+    """Per sampler: pooled successes per task and per group, with Wilson intervals.
+
+    ``{sampler: {"tasks": {task: (successes, n, lo, hi)}, "high": (...), "low": (...),
+    "all": (...), "seed_means": {"high": [..], "low": [..], "all": [..]}}}``; a group's rate is
+    the mean of its tasks' rates (equal weight per task), its interval the Wilson interval of
+    the pooled counts (every task has the same number of episodes).
+    """
+    from tempsample_rs.sim.tasks import get_task
+
+    tasks = list(results["config"]["tasks"])
+    groups = {
+        "high": [t for t in tasks if get_task(t).high_resource],
+        "low": [t for t in tasks if not get_task(t).high_resource],
+        "all": tasks,
+    }
+    out: Dict[str, Dict[str, Any]] = {}
+    for sampler in results["config"]["samplers"]:
+        runs = [r for r in results["runs"] if r["sampler"] == sampler]
+        if not runs:
+            continue
+        entry: Dict[str, Any] = {"tasks": {}, "seed_means": {g: [] for g in groups}}
+        for t in tasks:
+            s = sum(r["per_task"][t]["successes"] for r in runs)
+            n = sum(r["per_task"][t]["episodes"] for r in runs)
+            entry["tasks"][t] = (s, n, *wilson_interval(s, n))
+        for g, members in groups.items():
+            if not members:
+                entry[g] = None
+                continue
+            s = sum(entry["tasks"][t][0] for t in members)
+            n = sum(entry["tasks"][t][1] for t in members)
+            entry[g] = (s, n, *wilson_interval(s, n))
+            for r in runs:
+                entry["seed_means"][g].append(
+                    float(np.mean([r["per_task"][t]["rate"] for t in members]))
+                )
+        out[sampler] = entry
+    return out
+
+
+def _pct(cell: Optional[Tuple[int, int, float, float]], ci: bool = True) -> str:
+    if cell is None:
+        return "-"
+    s, n, lo, hi = cell
+    text = f"{100 * s / n:.0f}"
+    return f"{text} [{100 * lo:.0f}, {100 * hi:.0f}]" if ci else text
+
+
+def format_table(results: Mapping[str, Any], ci: bool = True, markdown: bool = True) -> str:
+    """The per-task success table (percent; ``[lo, hi]`` Wilson 95% intervals)."""
+    summary = summarize(results)
+    tasks = list(results["config"]["tasks"])
+    head = ["sampler", *tasks, "high mean", "low mean", "all"]
+    rows = []
+    for sampler, e in summary.items():
+        rows.append(
+            [sampler]
+            + [_pct(e["tasks"][t], ci) for t in tasks]
+            + [_pct(e["high"], ci), _pct(e["low"], ci), _pct(e["all"], ci)]
+        )
+    if markdown:
+        lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        lines += ["| " + " | ".join(r) + " |" for r in rows]
+        return "\n".join(lines)
+    table = [head] + rows
+    widths = [max(len(r[c]) for r in table) for c in range(len(head))]
+    lines = ["  ".join(c.rjust(w) for c, w in zip(r, widths)) for r in table]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def _plot(results: Mapping[str, Any], path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    summary = summarize(results)
+    tasks = list(results["config"]["tasks"])
+    samplers = list(summary)
+    fig, (ax1, ax2) = plt.subplots(
+        1, 2, figsize=(13, 4.2), gridspec_kw={"width_ratios": [3, 1.2]}, constrained_layout=True
+    )
+    width = 0.8 / max(1, len(samplers))
+    cmap = plt.get_cmap("tab10")
+    for i, s in enumerate(samplers):
+        e = summary[s]
+        x = np.arange(len(tasks)) + (i - (len(samplers) - 1) / 2) * width
+        rate = np.array([e["tasks"][t][0] / e["tasks"][t][1] for t in tasks])
+        lo = rate - np.array([e["tasks"][t][2] for t in tasks])
+        hi = np.array([e["tasks"][t][3] for t in tasks]) - rate
+        ax1.bar(x, 100 * rate, width, yerr=100 * np.stack([lo, hi]), label=s, color=cmap(i),
+                capsize=2, error_kw={"lw": 0.8})  # fmt: skip
+    ax1.set_xticks(np.arange(len(tasks)), tasks, rotation=20, ha="right")
+    ax1.set_ylabel("success (%)")
+    ax1.set_ylim(0, 105)
+    ax1.set_title("per task (Wilson 95% intervals, pooled over seeds)")
+    ax1.legend(fontsize=8, ncol=3)
+    groups = [g for g in ("high", "low") if summary[samplers[0]][g] is not None]
+    for i, s in enumerate(samplers):
+        e = summary[s]
+        x = np.arange(len(groups)) + (i - (len(samplers) - 1) / 2) * width
+        rate = np.array([e[g][0] / e[g][1] for g in groups])
+        err = np.stack([rate - [e[g][2] for g in groups], [e[g][3] for g in groups] - rate])
+        ax2.bar(x, 100 * rate, width, yerr=100 * err, color=cmap(i), capsize=2,
+                error_kw={"lw": 0.8})  # fmt: skip
+    ax2.set_xticks(np.arange(len(groups)), [f"{g}-resource" for g in groups])
+    ax2.set_ylim(0, 105)
+    ax2.set_title("group means")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _environment() -> str:
+    import mujoco
+    import torch
+
+    return (
+        f"{platform.machine()}, {os.cpu_count()} CPU cores (shared with other jobs), Python "
+        f"{platform.python_version()}, torch {torch.__version__} (CPU, 1 thread per process), "
+        f"mujoco {mujoco.__version__}"
+    )
+
+
+def write_results(
+    results: Mapping[str, Any],
+    out_dir: os.PathLike | str,
+    command: str,
+    wall_seconds: float,
+    name: str = "panda",
+    title: str = "Imbalanced behaviour cloning on the MuJoCo Franka Panda",
+    note: Optional[str] = None,
+) -> str:
+    """Write ``<out_dir>/<name>.md`` and ``<out_dir>/<name>.png``; returns the page path."""
+    from tempsample_rs.sim.tasks import get_task
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    png = out / f"{name}.png"
+    _plot(results, str(png))
+    cfg = results["config"]
+    summary = summarize(results)
+    total_frames = sum(d["frames"] for d in results["data"].values())
+    lines = [f"# {title}", ""]
+    if note:
+        lines += [note, ""]
+    lines += [
+        "Generated by:",
+        "",
+        "```",
+        command,
+        "```",
+        "",
+        f"Wall time: {wall_seconds / 60:.1f} min ({len(results['runs'])} runs, "
+        f"{results['cached']} reused from the cache). Machine: {_environment()}.",
+        "",
+        "## Setup",
+        "",
+        "Scripted-expert demos recorded as MCAP (`tempsample sim record`), ingested with "
+        "`tempsample ingest mcap` into a store, one multi-task BC policy per (sampler, seed) "
+        "trained through `TemperatureSampledDataset`, evaluated on the same initial states "
+        f"(episode k of every task starts from seed {cfg['eval_seed']} + k) for every policy.",
+        "",
+        "| task | group | demos | frames | share of frames |",
+        "|---|---|---|---|---|",
+    ]
+    for t in cfg["tasks"]:
+        d = results["data"].get(t, {"demos": 0, "frames": 0})
+        group = "high" if get_task(t).high_resource else "low"
+        lines.append(
+            f"| {t} | {group} | {d['demos']} | {d['frames']} | "
+            f"{100 * d['frames'] / total_frames:.1f}% |"
+        )
+    budget = cfg["steps"] * cfg["batch_size"]
+    lines += [
+        "",
+        f"Policy: MLP {cfg['layers']} x {cfg['hidden']} (LayerNorm, GELU) on the last 2 "
+        f"observations (38-D state, normalised) + task one-hot -> {cfg['chunk']} actions; L1 "
+        f"loss masked by `action_is_pad`; AdamW lr {cfg['lr']:g} (warm-up, cosine to 10%); "
+        f"{cfg['steps']} steps x batch {cfg['batch_size']} = {budget} samples for every sampler; "
+        f"executes {cfg['execute']} actions per chunk, then re-plans. Seeds "
+        f"{', '.join(map(str, cfg['seeds']))}; {cfg['episodes']} evaluation episodes per task "
+        "per seed.",
+        "",
+        "Samplers (expected share of all training samples that go to the low-resource tasks):",
+        "",
+    ]
+    low = [t for t in cfg["tasks"] if not get_task(t).high_resource]
+    for s in cfg["samplers"]:
+        share = _low_share(results, s) if low else None
+        desc = SAMPLERS[s] + (f", N = {cfg['unimax_epochs']:g}" if s == "unimax" else "")
+        lines.append(
+            f"- `{s}`: {desc}"
+            + (f"; low-resource share {100 * share:.1f}%" if share is not None else "")
+        )
+    lines += [
+        "",
+        "## Results",
+        "",
+        "Success rate (%) per task, pooled over seeds, with Wilson 95% intervals `[lo, hi]`; "
+        "group means weight each task equally.",
+        "",
+        format_table(results),
+        "",
+        f"![success per task and group]({png.name})",
+        "",
+        "Per seed (group means, %; training time and final training loss):",
+        "",
+        "| sampler | seed | high | low | all | train s | eval s | final loss |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in results["runs"]:
+        rates = {t: r["per_task"][t]["rate"] for t in cfg["tasks"]}
+        hi = [rates[t] for t in cfg["tasks"] if get_task(t).high_resource]
+        lo = [rates[t] for t in cfg["tasks"] if not get_task(t).high_resource]
+
+        def m(v: List[float]) -> str:
+            return f"{100 * np.mean(v):.0f}" if v else "-"
+
+        loss = f"{r['final_loss']:.4f}" if r.get("final_loss") is not None else "-"
+        lines.append(
+            f"| {r['sampler']} | {r['seed']} | {m(hi)} | {m(lo)} | {m(list(rates.values()))} | "
+            f"{r['train_seconds']:.0f} | {r['eval_seconds']:.0f} | {loss} |"
+        )
+    lines += ["", "## What the numbers say", ""] + _observations(summary) + [""]
+    page = out / f"{name}.md"
+    page.write_text("\n".join(lines))
+    return str(page)
+
+
+def _low_share(results: Mapping[str, Any], sampler: str) -> float:
+    from tempsample_rs._core import TaskMixture  # noqa: F401
+    from tempsample_rs.sim.tasks import get_task
+    from tempsample_rs.store import Store
+
+    cfg = results["config"]
+    store = Store.open(results["store"])
+    sizes = np.array(
+        [int(store.episode_lengths[store.episode_tasks == t].sum()) for t in range(store.num_tasks)]
+    )
+    mix = build_mixture(sampler, sizes, cfg["steps"] * cfg["batch_size"], cfg["unimax_epochs"])
+    grid = (np.arange(1000) + 0.5) / 1000
+    probs = np.mean([mix.probabilities(float(t)) for t in grid], axis=0)
+    low = [i for i, n in enumerate(store.task_names) if not get_task(n).high_resource]
+    return float(probs[low].sum())
+
+
+def _observations(summary: Mapping[str, Any]) -> List[str]:
+    """Generated, not hand-written: rankings and which differences the intervals resolve."""
+    out: List[str] = []
+    for g in ("low", "high", "all"):
+        cells = {s: e[g] for s, e in summary.items() if e[g] is not None}
+        if not cells:
+            continue
+        ranked = sorted(cells, key=lambda s: -cells[s][0] / cells[s][1])
+        best = ranked[0]
+        b = cells[best]
+        overlapping = [s for s in ranked[1:] if cells[s][3] >= b[2]]
+        text = ", ".join(f"`{s}` {100 * cells[s][0] / cells[s][1]:.0f}%" for s in ranked)
+        out.append(
+            f"- {g}-resource mean, best to worst: {text}. The best (`{best}`) is "
+            + (
+                "not separated from "
+                + ", ".join(f"`{s}`" for s in overlapping)
+                + " by the 95% intervals."
+                if overlapping
+                else "ahead of every other sampler beyond the 95% intervals."
+            )
+        )
+    if "random" in summary and "cosine_warm" in summary:
+        r, c = summary["random"], summary["cosine_warm"]
+        for g in ("low", "high"):
+            if r[g] is None:
+                continue
+            d = 100 * (c[g][0] / c[g][1] - r[g][0] / r[g][1])
+            out.append(
+                f"- cosine warming vs random, {g}-resource: {d:+.0f} points "
+                f"({_pct(c[g])} vs {_pct(r[g])})."
+            )
+    return out
+
+
+# -- CLI ------------------------------------------------------------------------------------------
+
+
+def add_config_args(p: argparse.ArgumentParser, defaults: PandaConfig) -> None:
+    """Flags of :class:`PandaConfig` (shared with ``tempsample demo``)."""
+    g = p.add_argument_group("setup")
+    g.add_argument("--tasks", default=",".join(defaults.tasks), help="comma-separated sim tasks")
+    g.add_argument(
+        "--demos-high",
+        type=int,
+        default=defaults.demos_high,
+        help=f"demos per pick-and-place task (default {defaults.demos_high})",
+    )
+    g.add_argument(
+        "--demos-low",
+        type=int,
+        default=defaults.demos_low,
+        help=f"demos per other task (default {defaults.demos_low})",
+    )
+    g.add_argument(
+        "--samplers",
+        default=",".join(defaults.samplers),
+        help=f"comma-separated, from {', '.join(SAMPLERS)}",
+    )
+    g.add_argument(
+        "--seeds", default=",".join(map(str, defaults.seeds)), help="comma-separated training seeds"
+    )
+    g.add_argument(
+        "--episodes",
+        type=int,
+        default=defaults.episodes,
+        help=f"evaluation episodes per task per seed (default {defaults.episodes})",
+    )
+    g.add_argument(
+        "--steps",
+        type=int,
+        default=defaults.steps,
+        help=f"training steps per run (default {defaults.steps})",
+    )
+    g.add_argument("--batch-size", type=int, default=defaults.batch_size)
+    g.add_argument("--hidden", type=int, default=defaults.hidden)
+    g.add_argument("--layers", type=int, default=defaults.layers)
+    g.add_argument("--chunk", type=int, default=defaults.chunk, help="actions predicted")
+    g.add_argument(
+        "--execute", type=int, default=defaults.execute, help="actions executed before re-planning"
+    )
+    g.add_argument("--lr", type=float, default=defaults.lr)
+    g.add_argument("--obs-noise", type=float, default=defaults.obs_noise)
+    g.add_argument("--unimax-epochs", type=float, default=defaults.unimax_epochs)
+    g.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    g.add_argument("--quiet", action="store_true", help="no progress bars")  # fmt: skip
+
+
+def config_from_args(args: argparse.Namespace) -> PandaConfig:
+    def ints(text: str) -> Tuple[int, ...]:
+        try:
+            return tuple(int(x) for x in text.split(",") if x.strip())
+        except ValueError:
+            raise InvalidArgumentError(
+                f"--seeds takes comma-separated integers, got {text!r}"
+            ) from None
+
+    return PandaConfig(
+        tasks=tuple(t.strip() for t in args.tasks.split(",") if t.strip()),
+        demos_high=args.demos_high,
+        demos_low=args.demos_low,
+        samplers=tuple(s.strip() for s in args.samplers.split(",") if s.strip()),
+        seeds=ints(args.seeds),
+        episodes=args.episodes,
+        steps=args.steps,
+        batch_size=args.batch_size,
+        hidden=args.hidden,
+        layers=args.layers,
+        chunk=args.chunk,
+        execute=args.execute,
+        lr=args.lr,
+        obs_noise=args.obs_noise,
+        unimax_epochs=args.unimax_epochs,
+    ).validate()
+
+
+def command_line(
+    prog: str, config: PandaConfig, defaults: PandaConfig, extra: Sequence[str]
+) -> str:
+    """The command that reproduces ``config``: every flag that differs from the defaults."""
+    flags: List[str] = []
+    names = {"demos_high", "demos_low", "episodes", "steps", "batch_size", "hidden", "layers",
+             "chunk", "execute", "lr", "obs_noise", "unimax_epochs"}  # fmt: skip
+    for f in dataclasses.fields(PandaConfig):
+        value, default = getattr(config, f.name), getattr(defaults, f.name)
+        if value == default:
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        if isinstance(value, tuple):
+            flags.append(f"{flag} {','.join(map(str, value))}")
+        elif f.name in names:
+            flags.append(f"{flag} {value:g}" if isinstance(value, float) else f"{flag} {value}")
+    return " ".join([prog, *flags, *map(shlex.quote, extra)]).strip()
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    """Registers ``panda`` under ``tempsample experiment``."""
+    p = subparsers.add_parser(
+        "panda",
+        help="imbalanced multi-task BC on the MuJoCo Panda: samplers compared",
+        description="Record imbalanced MCAP demos (cached), ingest, train one BC policy per "
+        "(sampler, seed) with the same budget, evaluate in the sim, write <out>/panda.md + PNG.",
+    )
+    add_config_args(p, PandaConfig())
+    p.add_argument("--out", default="docs/results", help="folder of panda.md and panda.png")
+    p.add_argument("--cache-dir", default="runs/panda", help="demos, stores, finished runs")
+    p.set_defaults(func=_run_cli)
+
+
+def _run_cli(args: argparse.Namespace) -> int:
+    t0 = time.perf_counter()
+    config = config_from_args(args)
+    results = run_panda_experiment(
+        config, args.cache_dir, workers=args.workers, progress=not args.quiet
+    )
+    extra = [] if args.out == "docs/results" else ["--out", args.out]
+    if args.cache_dir != "runs/panda":
+        extra += ["--cache-dir", args.cache_dir]
+    command = command_line("tempsample experiment panda", config, PandaConfig(), extra)
+    page = write_results(results, args.out, command, time.perf_counter() - t0)
+    print(format_table(results, markdown=False))
+    print(f"wrote {page} in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+    return 0

@@ -1,0 +1,110 @@
+"""End-to-end smoke tests of the Panda experiment, ``tempsample demo`` and ``tempsample sim``.
+
+Tiny on purpose (2 low-resource tasks, 2 demos each, a few training steps, 1 episode per task):
+they check that record -> ingest -> train -> evaluate -> page runs through the CLI entry and that
+the cache is reused, not what success rates come out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+
+import pytest
+
+pytest.importorskip("mujoco")
+pytest.importorskip("torch")
+pytest.importorskip("matplotlib")
+
+import tempsample_rs as ts  # noqa: E402
+from tempsample_rs.cli import main  # noqa: E402
+from tempsample_rs.experiments import panda  # noqa: E402
+
+TINY = [
+    "--tasks", "press_button,open_drawer", "--demos-low", "2", "--samplers", "random,cosine_warm",
+    "--seeds", "0", "--steps", "6", "--batch-size", "16", "--hidden", "32", "--layers", "1",
+    "--episodes", "1", "--workers", "1", "--quiet",
+]  # fmt: skip
+
+
+def _experiment(argv):
+    """``tempsample experiment panda ...`` through the CLI when the shared ``experiment`` command
+    is in the tree; otherwise through this module's own ``add_parser`` (same function)."""
+    if importlib.util.find_spec("tempsample_rs.commands.experiment") is not None:
+        return main(["experiment", "panda", *argv])
+    parser = argparse.ArgumentParser()
+    panda.add_parser(parser.add_subparsers())
+    args = parser.parse_args(["panda", *argv])
+    return args.func(args)
+
+
+@pytest.fixture(scope="module")
+def experiment(tmp_path_factory):
+    root = tmp_path_factory.mktemp("panda")
+    argv = [*TINY, "--out", str(root / "docs"), "--cache-dir", str(root / "cache")]
+    assert _experiment(argv) == 0
+    return root, argv
+
+
+def test_experiment_writes_page_plot_and_runs(experiment, capsys):
+    root, _ = experiment
+    page = (root / "docs" / "panda.md").read_text()
+    assert "tempsample experiment panda --tasks press_button,open_drawer" in page
+    assert "| random | " in page and "| cosine_warm | " in page
+    assert "Wilson 95%" in page and "low mean" in page
+    assert (root / "docs" / "panda.png").stat().st_size > 1000
+    runs = sorted((root / "cache" / "runs").glob("*.json"))
+    assert len(runs) == 2
+    record = json.loads(runs[0].read_text())
+    assert set(record["per_task"]) == {"press_button", "open_drawer"}
+    assert record["per_task"]["press_button"]["episodes"] == 1
+    store = ts.Store.open(next((root / "cache" / "stores").iterdir()))
+    assert sorted(store.task_names) == ["open_drawer", "press_button"]
+    assert store.num_episodes == 4
+
+
+def test_rerun_reuses_cached_runs(experiment, capsys):
+    root, argv = experiment
+    before = {p.name: p.stat().st_mtime_ns for p in (root / "cache" / "runs").glob("*.json")}
+    assert _experiment(argv) == 0
+    after = {p.name: p.stat().st_mtime_ns for p in (root / "cache" / "runs").glob("*.json")}
+    assert before == after
+    assert "2 reused from the cache" in (root / "docs" / "panda.md").read_text()
+
+
+def test_sim_eval_prints_per_task_success(experiment, capsys):
+    root, _ = experiment
+    ckpt = sorted((root / "cache" / "runs").glob("random_seed0_*.pt"))[0]
+    rc = main(["sim", "eval", "--policy", str(ckpt), "--episodes", "1", "--tasks",
+               "press_button", "--workers", "1"])  # fmt: skip
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "press_button" in out and "95% interval" in out
+    assert main(["sim", "eval", "--policy", str(ckpt), "--tasks", "push_puck"]) == 1
+
+
+def test_demo_runs_through_the_cli(tmp_path, capsys):
+    argv = ["demo", *TINY, "--tasks", "press_button", "--out", str(tmp_path / "demo")]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "success rate (%) per task" in out and "cosine_warm" in out
+    assert (tmp_path / "demo" / "results.md").exists()
+
+
+def test_sim_record_and_demo_spec_errors(tmp_path, capsys):
+    assert (
+        main(["sim", "record", "--demos", "press_button=1", "--out", str(tmp_path), "--quiet"]) == 0
+    )
+    assert len(list(tmp_path.glob("press_button_seed*.mcap"))) == 1
+    assert main(["sim", "record", "--demos", "press_button", "--out", str(tmp_path)]) == 1
+    assert "TASK=COUNT" in capsys.readouterr().err
+
+
+def test_wilson_interval_and_bad_sampler():
+    lo, hi = panda.wilson_interval(0, 20)
+    assert lo == 0.0 and 0.16 < hi < 0.17
+    lo, hi = panda.wilson_interval(10, 20)
+    assert abs((lo + hi) / 2 - 0.5) < 1e-9 and 0.29 < lo < 0.30
+    with pytest.raises(ts.InvalidArgumentError, match="unknown sampler"):
+        panda.PandaConfig(samplers=("nope",)).validate()
