@@ -128,6 +128,25 @@ def test_normalization_stats_match_numpy(tmp_path):
     np.testing.assert_allclose(stats["obs_std"], np.maximum(all_obs.std(0), 1e-2), rtol=1e-4)
 
 
+def test_relative_features_are_appended_and_normalised(tmp_path):
+    from tempsample_rs.policy import augment_obs
+
+    store = build_store(tmp_path / "store")
+    obs = np.array([[1.0, 2.0, 4.0]], dtype=np.float32)
+    np.testing.assert_array_equal(augment_obs(obs, [[2, 0, 1]]), [[1.0, 2.0, 4.0, 3.0]])
+    assert torch.equal(
+        augment_obs(torch.from_numpy(obs), [[1, 0, 2]]), torch.tensor([[1.0, 2, 4, 1, 2]])
+    )
+    config = PolicyConfig(**CONFIG, relative=[[1, 0, 1]])
+    result = train_policy(store, 1.0, config, progress=False)
+    assert result.model.obs_mean.shape == (4,)
+    # obs[1] - obs[0] is 0.25 in every frame of this store: its mean is exact, its std floored.
+    assert abs(float(result.model.obs_mean[3]) - 0.25) < 1e-6
+    assert float(result.model.obs_std[3]) == pytest.approx(1e-2)
+    with pytest.raises(ts.InvalidArgumentError, match="reaches past obs_dim"):
+        train_policy(store, 1.0, PolicyConfig(**CONFIG, relative=[[2, 0, 2]]), progress=False)
+
+
 def test_bad_config_and_checkpoint_errors(tmp_path):
     with pytest.raises(ts.InvalidArgumentError, match="execute"):
         PolicyConfig(chunk=4, execute=8).validate()

@@ -40,6 +40,7 @@ __all__ = [
     "AdamW",
     "TrainResult",
     "normalization_stats",
+    "augment_obs",
     "train_policy",
     "save_checkpoint",
     "load_checkpoint",
@@ -69,6 +70,11 @@ class PolicyConfig:
         loss: ``"l1"`` or ``"mse"``.
         obs_noise: std of Gaussian noise added to the normalised observations in training
             (a cheap guard against compounding errors; 0 disables).
+        relative: extra input features ``obs[a:a+w] - obs[b:b+w]`` as ``[a, b, w]`` triples
+            (e.g. cube minus gripper position). An MLP on absolute positions has to learn such
+            differences to centimetre precision before it can grasp or place; given directly,
+            the phase switches of the experts (close when the cube is between the fingers,
+            lower when it is over the goal) become thresholds on single inputs.
     """
 
     obs_horizon: int = 2
@@ -84,6 +90,7 @@ class PolicyConfig:
     steps: int = 3000
     loss: str = "l1"
     obs_noise: float = 0.0
+    relative: List[List[int]] = dataclasses.field(default_factory=list)
 
     def validate(self) -> PolicyConfig:
         for name in ("obs_horizon", "chunk", "execute", "hidden", "layers", "batch_size", "steps"):
@@ -98,9 +105,22 @@ class PolicyConfig:
             raise InvalidArgumentError(
                 f"PolicyConfig.loss must be 'l1' or 'mse', got {self.loss!r}"
             )
+        for triple in self.relative:
+            if len(triple) != 3 or any(not isinstance(x, int) or x < 0 for x in triple):
+                raise InvalidArgumentError(
+                    f"PolicyConfig.relative holds [a, b, width] int triples >= 0, got {triple!r}"
+                )
         if not self.lr > 0 or self.warmup_steps < 0 or self.obs_noise < 0:
             raise InvalidArgumentError("PolicyConfig: lr must be > 0, warmup and noise >= 0")
         return self
+
+
+def augment_obs(obs: Any, relative: Sequence[Sequence[int]]) -> Any:
+    """``obs [..., D]`` with the ``relative`` differences appended (numpy or torch)."""
+    if not relative:
+        return obs
+    parts = [obs] + [obs[..., a : a + w] - obs[..., b : b + w] for a, b, w in relative]
+    return torch.cat(parts, -1) if isinstance(obs, torch.Tensor) else np.concatenate(parts, -1)
 
 
 class BCPolicy(nn.Module):
@@ -124,7 +144,14 @@ class BCPolicy(nn.Module):
         super().__init__()
         self.obs_dim, self.act_dim, self.num_tasks = int(obs_dim), int(act_dim), int(num_tasks)
         self.obs_horizon, self.chunk = config.obs_horizon, config.chunk
-        width = self.obs_horizon * self.obs_dim + self.num_tasks
+        self.relative = [list(map(int, t)) for t in config.relative]
+        for a, b, w in self.relative:
+            if max(a, b) + w > self.obs_dim:
+                raise InvalidArgumentError(
+                    f"relative feature [{a}, {b}, {w}] reaches past obs_dim = {self.obs_dim}"
+                )
+        in_dim = self.obs_dim + sum(w for _, _, w in self.relative)
+        width = self.obs_horizon * in_dim + self.num_tasks
         blocks: List[nn.Module] = []
         for _ in range(config.layers):
             blocks += [nn.Linear(width, config.hidden), nn.LayerNorm(config.hidden), nn.GELU()]
@@ -132,17 +159,19 @@ class BCPolicy(nn.Module):
         blocks.append(nn.Linear(width, self.chunk * self.act_dim))
         self.net = nn.Sequential(*blocks)
         stats = stats or {}
-        for key, dim in (("obs", obs_dim), ("act", act_dim)):
+        for key, dim in (("obs", in_dim), ("act", act_dim)):
             mean = stats.get(f"{key}_mean", np.zeros(dim))
             std = stats.get(f"{key}_std", np.ones(dim))
             self.register_buffer(f"{key}_mean", torch.as_tensor(mean, dtype=torch.float32))
             self.register_buffer(f"{key}_std", torch.as_tensor(std, dtype=torch.float32))
 
     def normalize_obs(self, obs: torch.Tensor) -> torch.Tensor:
-        return (obs - self.obs_mean) / self.obs_std
+        """Raw ``[..., obs_dim]`` -> augmented (``relative``) and normalised inputs."""
+        return (augment_obs(obs, self.relative) - self.obs_mean) / self.obs_std
 
     def forward(self, obs_norm: torch.Tensor, task_index: torch.Tensor) -> torch.Tensor:
-        """``obs_norm`` [B, H, obs_dim] (normalised), ``task_index`` [B] -> [B, chunk, act_dim]."""
+        """``obs_norm`` [B, H, inputs] (:meth:`normalize_obs`), ``task_index`` [B] -> actions
+        [B, chunk, act_dim] (normalised)."""
         onehot = nn.functional.one_hot(task_index.long(), self.num_tasks).to(obs_norm.dtype)
         x = torch.cat([obs_norm.flatten(1), onehot], dim=1)
         return self.net(x).view(-1, self.chunk, self.act_dim)
@@ -154,9 +183,13 @@ class BCPolicy(nn.Module):
 
 
 def normalization_stats(
-    store: Store, obs_key: str = "observation.state", act_key: str = "action"
+    store: Store,
+    obs_key: str = "observation.state",
+    act_key: str = "action",
+    relative: Sequence[Sequence[int]] = (),
 ) -> Dict[str, np.ndarray]:
-    """Per-dimension mean / std of observations and actions over every frame of the store.
+    """Per-dimension mean / std of observations (with the ``relative`` differences appended)
+    and actions over every frame of the store.
 
     Stds are floored (1e-2 for observations, 1e-3 for actions) so that a dimension that is
     constant in the data (a fixture that never moves in these demos) is not blown up to huge
@@ -170,6 +203,8 @@ def normalization_stats(
         batch = store.gather(idx, features=[obs_key, act_key])
         for key in (obs_key, act_key):
             x = batch[key].reshape(len(idx), -1).astype(np.float64)
+            if key == obs_key:
+                x = augment_obs(x, relative)
             s, s2 = sums.get(key, (0.0, 0.0))
             sums[key] = (s + x.sum(0), s2 + (x * x).sum(0))
     out: Dict[str, np.ndarray] = {}
@@ -355,7 +390,7 @@ def train_policy(
     )
 
     torch.manual_seed(seed)
-    stats = saved["stats"] if saved else normalization_stats(store)
+    stats = saved["stats"] if saved else normalization_stats(store, relative=config.relative)
     model = BCPolicy(obs_dim, act_dim, store.num_tasks, config, stats)
     optim = AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     ds = TemperatureSampledDataset(
