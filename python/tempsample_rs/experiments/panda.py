@@ -36,6 +36,7 @@ from tempsample_rs.errors import InvalidArgumentError
 __all__ = [
     "SAMPLERS",
     "MAIN_SAMPLERS",
+    "RELATIVE_FEATURES",
     "PandaConfig",
     "build_mixture",
     "wilson_interval",
@@ -58,6 +59,17 @@ SAMPLERS: Dict[str, str] = {
     "cosine_decay": "cosine decay tau 5 -> 1",
 }
 MAIN_SAMPLERS: Tuple[str, ...] = tuple(SAMPLERS)
+#: (a, b) pairs of OBS_LAYOUT fields whose difference a - b is an extra policy input.
+RELATIVE_FEATURES: Tuple[Tuple[str, str], ...] = (
+    ("cube_pos", "tcp_pos"),
+    ("goal_pos", "cube_pos"),
+    ("puck_pos", "tcp_pos"),
+    ("goal_pos", "puck_pos"),
+    ("button_pos", "tcp_pos"),
+    ("handle_pos", "tcp_pos"),
+    ("goal_pos", "tcp_pos"),
+    ("bin_pos", "tcp_pos"),
+)
 _RUN_FORMAT = "tempsample_rs.experiments.panda.run/1"
 
 
@@ -74,8 +86,10 @@ class PandaConfig:
         episodes: evaluation episodes per task per seed (seeds ``eval_seed + k``).
         unimax_epochs: UniMax's cap on epochs per task.
         demo_seed: first demo seed.
-        steps, batch_size, hidden, layers, chunk, execute, lr, obs_noise: the policy's
+        steps, obs_horizon, batch_size, hidden, layers, chunk, execute, lr, obs_noise: the policy's
             :class:`~tempsample_rs.policy.PolicyConfig` fields.
+        relative: give the policy the object-minus-gripper and goal-minus-object differences of
+            :data:`RELATIVE_FEATURES` as extra inputs.
     """
 
     tasks: Tuple[str, ...] = (
@@ -96,6 +110,7 @@ class PandaConfig:
     unimax_epochs: float = 100.0
     demo_seed: int = 0
     steps: int = 3000
+    obs_horizon: int = 2
     batch_size: int = 128
     hidden: int = 256
     layers: int = 3
@@ -103,12 +118,19 @@ class PandaConfig:
     execute: int = 8
     lr: float = 1e-3
     obs_noise: float = 0.0
+    relative: bool = True
 
     def policy_config(self) -> Any:
         from tempsample_rs.policy import PolicyConfig
+        from tempsample_rs.sim.tasks import OBS_LAYOUT
 
+        rel = [
+            [OBS_LAYOUT[a].start, OBS_LAYOUT[b].start, OBS_LAYOUT[a].stop - OBS_LAYOUT[a].start]
+            for a, b in RELATIVE_FEATURES
+        ]
         return PolicyConfig(
             steps=self.steps,
+            obs_horizon=self.obs_horizon,
             batch_size=self.batch_size,
             hidden=self.hidden,
             layers=self.layers,
@@ -116,6 +138,7 @@ class PandaConfig:
             execute=self.execute,
             lr=self.lr,
             obs_noise=self.obs_noise,
+            relative=rel if self.relative else [],
         ).validate()
 
     def demo_counts(self) -> Dict[str, int]:
@@ -713,8 +736,10 @@ def write_results(
     budget = cfg["steps"] * cfg["batch_size"]
     lines += [
         "",
-        f"Policy: MLP {cfg['layers']} x {cfg['hidden']} (LayerNorm, GELU) on the last 2 "
-        f"observations (38-D state, normalised) + task one-hot -> {cfg['chunk']} actions; L1 "
+        f"Policy: MLP {cfg['layers']} x {cfg['hidden']} (LayerNorm, GELU) on the last "
+        f"{cfg['obs_horizon']} observations (38-D state"
+        + (", plus object-minus-gripper / goal-minus-object differences" if cfg["relative"] else "")
+        + f", normalised) + task one-hot -> {cfg['chunk']} actions; L1 "
         f"loss masked by `action_is_pad`; AdamW lr {cfg['lr']:g} (warm-up, cosine to 10%); "
         f"{cfg['steps']} steps x batch {cfg['batch_size']} = {budget} samples for every sampler; "
         f"executes {cfg['execute']} actions per chunk, then re-plans. Seeds "
@@ -858,6 +883,12 @@ def add_config_args(p: argparse.ArgumentParser, defaults: PandaConfig) -> None:
         default=defaults.steps,
         help=f"training steps per run (default {defaults.steps})",
     )
+    g.add_argument(
+        "--obs-horizon",
+        type=int,
+        default=defaults.obs_horizon,
+        help="observations fed to the policy",
+    )
     g.add_argument("--batch-size", type=int, default=defaults.batch_size)
     g.add_argument("--hidden", type=int, default=defaults.hidden)
     g.add_argument("--layers", type=int, default=defaults.layers)
@@ -867,6 +898,12 @@ def add_config_args(p: argparse.ArgumentParser, defaults: PandaConfig) -> None:
     )
     g.add_argument("--lr", type=float, default=defaults.lr)
     g.add_argument("--obs-noise", type=float, default=defaults.obs_noise)
+    g.add_argument(
+        "--no-relative",
+        dest="relative",
+        action="store_false",
+        help="no object-minus-gripper difference inputs",
+    )
     g.add_argument("--unimax-epochs", type=float, default=defaults.unimax_epochs)
     g.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
     g.add_argument("--quiet", action="store_true", help="no progress bars")  # fmt: skip
@@ -889,6 +926,7 @@ def config_from_args(args: argparse.Namespace) -> PandaConfig:
         seeds=ints(args.seeds),
         episodes=args.episodes,
         steps=args.steps,
+        obs_horizon=args.obs_horizon,
         batch_size=args.batch_size,
         hidden=args.hidden,
         layers=args.layers,
@@ -896,6 +934,7 @@ def config_from_args(args: argparse.Namespace) -> PandaConfig:
         execute=args.execute,
         lr=args.lr,
         obs_noise=args.obs_noise,
+        relative=args.relative,
         unimax_epochs=args.unimax_epochs,
     ).validate()
 
@@ -905,14 +944,29 @@ def command_line(
 ) -> str:
     """The command that reproduces ``config``: every flag that differs from the defaults."""
     flags: List[str] = []
-    names = {"demos_high", "demos_low", "episodes", "steps", "batch_size", "hidden", "layers",
-             "chunk", "execute", "lr", "obs_noise", "unimax_epochs"}  # fmt: skip
+    names = {
+        "demos_high",
+        "demos_low",
+        "episodes",
+        "steps",
+        "obs_horizon",
+        "batch_size",
+        "hidden",
+        "layers",
+        "chunk",
+        "execute",
+        "lr",
+        "obs_noise",
+        "unimax_epochs",
+    }
     for f in dataclasses.fields(PandaConfig):
         value, default = getattr(config, f.name), getattr(defaults, f.name)
         if value == default:
             continue
         flag = "--" + f.name.replace("_", "-")
-        if isinstance(value, tuple):
+        if isinstance(value, bool):
+            flags.append(f"--no-{f.name}" if not value else f"--{f.name}")
+        elif isinstance(value, tuple):
             flags.append(f"{flag} {','.join(map(str, value))}")
         elif f.name in names:
             flags.append(f"{flag} {value:g}" if isinstance(value, float) else f"{flag} {value}")
