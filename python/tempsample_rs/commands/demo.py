@@ -30,7 +30,7 @@ def _defaults():
         samplers=("random", "cosine_warm"),
         seeds=(0,),
         episodes=10,
-        steps=2000,
+        steps=3000,
     )
 
 

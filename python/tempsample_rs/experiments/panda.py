@@ -109,13 +109,15 @@ class PandaConfig:
     eval_seed: int = 1_000_000
     unimax_epochs: float = 100.0
     demo_seed: int = 0
-    steps: int = 3000
-    obs_horizon: int = 2
+    steps: int = 4000
+    # 8 observations (0.4 s), not 2: with 2 the policy cannot tell "cube just grasped, lift" from
+    # "cube lowered onto the goal, release" and placed 0% in pilot runs (docs/panda.md).
+    obs_horizon: int = 8
     batch_size: int = 128
     hidden: int = 256
     layers: int = 3
-    chunk: int = 16
-    execute: int = 8
+    chunk: int = 8
+    execute: int = 4
     lr: float = 1e-3
     obs_noise: float = 0.0
     relative: bool = True
