@@ -274,3 +274,23 @@ def test_missing_topic_and_field_errors_name_them(tmp_path):
     wrong = {"task": "t", "features": {"a": {"topic": "/ee_pose", "fields": ["pose.twist"]}}}
     with pytest.raises(ts.IngestError, match=r"field 'pose.twist'.*fields \['header', 'pose'\]"):
         read_mcap_episode(path, wrong)
+
+
+def test_unsupported_encoding_and_truncation_messages(tmp_path):
+    from mcap.writer import Writer
+
+    path = tmp_path / "proto.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema(name="Foo", encoding="protobuf", data=b"")
+        cid = w.register_channel(topic="/foo", message_encoding="protobuf", schema_id=sid)
+        w.add_message(channel_id=cid, log_time=0, publish_time=0, data=b"\x00")
+        w.finish()
+    mapping = {"task": "t", "features": {"a": {"topic": "/foo"}}}
+    with pytest.raises(ts.IngestError, match="proto.mcap.*supported: json, and cdr"):
+        read_mcap_episode(path, mapping)
+    data = path.read_bytes()
+    (tmp_path / "cut.mcap").write_bytes(data[: len(data) - 40])
+    with pytest.raises(ts.IngestError, match="cut.mcap.*truncated"):
+        read_mcap_episode(tmp_path / "cut.mcap", mapping)

@@ -110,8 +110,9 @@ class PandaConfig:
     unimax_epochs: float = 100.0
     demo_seed: int = 0
     steps: int = 4000
-    # 8 observations (0.4 s), not 2: with 2 the policy cannot tell "cube just grasped, lift" from
-    # "cube lowered onto the goal, release" and placed 0% in pilot runs (docs/panda.md).
+    # 8 observations (0.4 s), not 2: with 2, the 3 x 256 MLP confused "cube just grasped: lift"
+    # with "cube lowered onto the goal: release" and placed 0% in pilot runs; a 3 x 512 MLP at
+    # 8000 steps placed with 2, but at ~4x the training cost (pilot table in docs/panda.md).
     obs_horizon: int = 8
     batch_size: int = 128
     hidden: int = 256

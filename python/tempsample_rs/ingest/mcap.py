@@ -446,10 +446,11 @@ def _read_raw(path: str, topics: Sequence[str]) -> Tuple[Dict[str, Dict[str, str
         reader = make_reader(f, decoder_factories=_decoder_factories())
         summary = reader.get_summary()
         if summary is None:
-            # A file cut short before its summary; the seeking reader would silently find nothing.
-            raise IngestError(
-                f"{path}: no MCAP summary section (the file is truncated or was not finished)"
-            )
+            # No summary section: an unfinished recording, or a writer that skips it. Read the
+            # records in order; a file cut short ends in an EndOfFile error (reported by the
+            # caller as truncated), a complete one reads like any other.
+            f.seek(0)
+            return _read_stream(f, topics, path)
         for ch in summary.channels.values():
             channels[ch.topic] = ch.message_encoding
         missing = [t for t in topics if t not in channels]
@@ -463,6 +464,48 @@ def _read_raw(path: str, topics: Sequence[str]) -> Tuple[Dict[str, Dict[str, str
             topics=list(topics), log_time_order=True
         ):
             msgs[channel.topic].append((message.log_time, message.publish_time, decoded))
+    return metadata, msgs, channels
+
+
+def _read_stream(f: Any, topics: Sequence[str], path: str) -> Tuple[Dict, Dict, Dict]:
+    from mcap.records import Channel, Message, Metadata, Schema
+    from mcap.stream_reader import StreamReader
+
+    factories = _decoder_factories()
+    schemas: Dict[int, Any] = {}
+    by_id: Dict[int, Any] = {}
+    decoders: Dict[int, Callable] = {}
+    metadata: Dict[str, Dict[str, str]] = {}
+    msgs: Dict[str, List[Tuple[int, int, Any]]] = {t: [] for t in topics}
+    for record in StreamReader(f, validate_crcs=True).records():
+        if isinstance(record, Schema):
+            schemas[record.id] = record
+        elif isinstance(record, Channel):
+            by_id[record.id] = record
+        elif isinstance(record, Metadata):
+            metadata[record.name] = dict(record.metadata)
+        elif isinstance(record, Message):
+            ch = by_id.get(record.channel_id)
+            if ch is None or ch.topic not in msgs:
+                continue
+            decode = decoders.get(ch.id)
+            if decode is None:
+                schema = schemas.get(ch.schema_id)
+                for factory in factories:
+                    decode = factory.decoder_for(ch.message_encoding, schema)
+                    if decode is not None:
+                        break
+                if decode is None:
+                    raise IngestError(
+                        f"{path}: topic {ch.topic}: no decoder for message encoding "
+                        f"{ch.message_encoding!r} (supported: json, and cdr with a ros2msg schema)"
+                    )
+                decoders[ch.id] = decode
+            msgs[ch.topic].append((record.log_time, record.publish_time, decode(record.data)))
+    channels = {ch.topic: ch.message_encoding for ch in by_id.values()}
+    missing = [t for t in topics if t not in channels]
+    if missing:
+        raise IngestError(f"{path}: topic(s) {missing} not in the file; it has {sorted(channels)}")
     return metadata, msgs, channels
 
 
@@ -507,6 +550,10 @@ def _read_episode(path: str, m: _Mapping, task: Optional[str]) -> Dict[str, Any]
     except FileNotFoundError:
         raise IngestError(f"{path}: no such file") from None
     except Exception as exc:  # the mcap reader, zstd/lz4 and the decoders raise many types
+        if type(exc).__name__ == "DecoderNotFoundError":
+            raise IngestError(
+                f"{path}: {exc}; supported: json, and cdr with a ros2msg schema"
+            ) from exc
         raise IngestError(
             f"{path}: cannot read the MCAP file ({type(exc).__name__}: {exc}); it is corrupt, "
             "truncated or not an MCAP file"
