@@ -58,6 +58,9 @@ and ``action`` from ``/action``; ``sim-topics`` assembles ``observation.state`` 
 instead (arm and finger joints from the ROS 2 CDR ``/joint_states_cdr`` channel, TCP pose, cube and
 puck poses, button and drawer joints; 32 values) for policies that see only what a real robot logs.
 
+Files without a summary section (a recorder that was killed, or one that never writes it) are read
+record by record; a complete one ingests normally, a truncated one is an error.
+
 Errors: a file that cannot be read (corrupt, truncated, missing topic, gap, undecodable message)
 raises :class:`~tempsample_rs.errors.IngestError` naming the file; :func:`ingest_mcap` skips it and
 reports it in the summary unless ``strict``. A bad mapping raises :class:`MappingConfigError`.
