@@ -40,6 +40,7 @@ fn main() {
             )
             .unwrap();
             let mut out = vec![0i64; n];
+            s.sample_tasks(0, &mut out).unwrap();
             let t = Instant::now();
             s.sample_tasks(0, &mut out).unwrap();
             let task_ns = t.elapsed().as_nanos() as f64 / n as f64;
