@@ -119,6 +119,8 @@ def rank_slice(
 
 STORE_FORMAT_NAME: str
 STORE_FORMAT_VERSION: int
+STORE_READ_VERSIONS: List[int]
+STORE_MAX_TASK_STATS_ELEMENTS: int
 
 @final
 class StoreWriterCore:
@@ -131,6 +133,7 @@ class StoreWriterCore:
         overwrite: bool,
         allow_empty: bool,
         fsync: bool,
+        stats: bool = True,
     ) -> StoreWriterCore: ...
     def add_episode(self, task: str, instruction: Optional[str], data: Any) -> None: ...
     def commit(self) -> Any: ...
@@ -156,6 +159,7 @@ class StoreCore:
     def num_episodes(self) -> int: ...
     @property
     def num_tasks(self) -> int: ...
+    def stats_json(self) -> Optional[str]: ...
     def episode_table(self) -> Tuple[np.ndarray, ...]: ...
     def gather_into(
         self,

@@ -37,6 +37,7 @@ __all__ = [
     "DEFAULT_SHARD_BYTES",
     "FORMAT_NAME",
     "FORMAT_VERSION",
+    "READ_VERSIONS",
     "Store",
     "StoreWriter",
     "verify",
@@ -46,6 +47,8 @@ __all__ = [
 FORMAT_NAME: str = _core.STORE_FORMAT_NAME
 #: Store layout version written and read by this library.
 FORMAT_VERSION: int = _core.STORE_FORMAT_VERSION
+#: Store layout versions this library opens (1: no statistics; 2: optional ``stats.json``).
+READ_VERSIONS: Tuple[int, ...] = tuple(_core.STORE_READ_VERSIONS)
 #: Default target size of one shard file.
 DEFAULT_SHARD_BYTES: int = 256 << 20
 
@@ -129,6 +132,9 @@ class StoreWriter:
         allow_empty: Allow committing a store with zero episodes (it opens with
             ``num_frames == 0``); by default such a commit raises ``StoreError``.
         fsync: fsync every file and directory (turn off only for scratch data).
+        stats: Compute per-feature statistics (mean, std, min, max, count per element,
+            overall and per task) while writing and store them as ``stats.json``
+            (:attr:`Store.stats`). Costs two passes over each episode's values in float64.
     """
 
     def __init__(
@@ -141,6 +147,7 @@ class StoreWriter:
         overwrite: bool = False,
         allow_empty: bool = False,
         fsync: bool = True,
+        stats: bool = True,
     ) -> None:
         self._done = True  # until the core writer exists, __del__ has nothing to warn about
         self._features = _normalize_features(features)
@@ -154,6 +161,7 @@ class StoreWriter:
             bool(overwrite),
             bool(allow_empty),
             bool(fsync),
+            bool(stats),
         )
         self._dtypes = {
             n: np.dtype(s["dtype"]).newbyteorder("<") for n, s in self._features.items()
@@ -300,6 +308,7 @@ class Store:
         for a in (lengths, tasks, starts, shards):
             a.setflags(write=False)
         self._lengths, self._tasks, self._starts, self._shards = lengths, tasks, starts, shards
+        self._stats_text: Optional[str] = None
 
     @classmethod
     def open(cls, path: PathLike, *, advice: str = "random") -> Store:
@@ -383,6 +392,34 @@ class Store:
             n: {"dtype": s["dtype"], "shape": list(s["shape"])}
             for n, s in self._feature_specs.items()
         }
+
+    @property
+    def has_stats(self) -> bool:
+        """Whether the store holds ``stats.json`` (format version 2, written with stats)."""
+        return "stats" in json.loads(self._core.manifest_json)
+
+    @property
+    def stats(self) -> Optional[Dict[str, Any]]:
+        """Per-feature statistics, or ``None`` for a store without them.
+
+        ``{"features": {name: {"count": int, "mean": ..., "std": ..., "min": ..., "max": ...}},
+        "tasks": {task_name: {name: {...}}}}``: nested lists in the feature's shape (a number
+        for a scalar feature), ``None`` where a value was NaN/inf; ``std`` is the population
+        std. Per-task entries only for features of at most 1024 elements per frame. A fresh
+        dict on every access. For stores without statistics use
+        :func:`tempsample_rs.stats.compute_stats`. See :mod:`tempsample_rs.stats`.
+
+        Raises:
+            StoreCorruptError: ``stats.json`` does not match its checksum or the schema.
+        """
+        from tempsample_rs.stats import stats_from_json
+
+        if self._stats_text is None:
+            text = self._core.stats_json()
+            if text is None:
+                return None
+            self._stats_text = text
+        return stats_from_json(self._stats_text, self._feature_specs, f"{self.path / 'stats.json'}")
 
     def __len__(self) -> int:
         return self.num_frames

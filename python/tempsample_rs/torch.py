@@ -29,6 +29,7 @@ from torch.utils.data import IterableDataset, Sampler, get_worker_info
 from tempsample_rs._core import IndexSampler, Schedule, TaskMixture, rank_slice
 from tempsample_rs.errors import InvalidArgumentError, ResumeStateError
 from tempsample_rs.mixtures import task_sizes
+from tempsample_rs.stats import normalizer_for_store
 from tempsample_rs.store import Store
 
 __all__ = [
@@ -153,6 +154,13 @@ class TemperatureSampledDataset(IterableDataset):
         size_unit: Task sizes for a tau/schedule mixture: ``"frames"`` or ``"episodes"``.
         gather_threads: Copy threads per gather (default 1 inside DataLoader workers, else
             the store's default).
+        normalize: ``None`` (default), ``"mean_std"`` (``(x - mean) / max(std, 1e-8)``) or
+            ``"min_max"`` (to [-1, 1]) for every float feature loaded, a dict feature -> mode
+            (integer features named there come back as float32), or a
+            :class:`~tempsample_rs.stats.Normalizer`. Uses the store's ``stats.json``
+            (overall statistics), vectorised per batch; padded window rows are normalised
+            too. Part of the configuration: a state saved with another mode is refused.
+            :func:`tempsample_rs.stats.unnormalize` undoes it (e.g. for predicted actions).
 
     Each batch is a dict of tensors: the features (and windows), ``*_is_pad``, ``index``,
     ``episode_index``, ``frame_index``, ``task_index`` (int64 ``[B]``) and ``step`` (0-d).
@@ -173,6 +181,7 @@ class TemperatureSampledDataset(IterableDataset):
         world_size: Optional[int] = None,
         size_unit: str = "frames",
         gather_threads: Optional[int] = None,
+        normalize: Any = None,
     ) -> None:
         super().__init__()
         self.store = store if isinstance(store, Store) else Store.open(store)
@@ -211,6 +220,10 @@ class TemperatureSampledDataset(IterableDataset):
             "total_steps": self.total_steps,
             "global_batch_size": self.global_batch_size,
         }
+        self._normalizer = normalizer_for_store(self.store, normalize, self.features)
+        self._config["normalize"] = (
+            None if self._normalizer is None else self._normalizer.describe()
+        )
         self._start_step = 0
         self._next_step = 0
         self._worker_resume: Optional[Dict[str, int]] = None
@@ -245,13 +258,16 @@ class TemperatureSampledDataset(IterableDataset):
         threads = self.gather_threads
         if threads is None and get_worker_info() is not None:
             threads = 1  # workers already run in parallel; don't oversubscribe the cores
-        return self.store.gather(
+        batch = self.store.gather(
             drawn["index"],
             deltas=self.deltas,
             features=self.features,
             episode_index=drawn["episode_index"],
             threads=threads,
         )
+        if self._normalizer is not None:
+            batch = self._normalizer.normalize(batch, inplace=True)
+        return batch
 
     def __iter__(self) -> Iterator[Dict[str, torch.Tensor]]:
         for step in self._steps():

@@ -577,7 +577,7 @@ fn corruption_is_reported_not_crashed() {
     // wrong format version
     let mpath = root.join("manifest.json");
     let manifest = fs::read_to_string(&mpath).unwrap();
-    fs::write(&mpath, manifest.replace("\"version\": 1", "\"version\": 2")).unwrap();
+    fs::write(&mpath, manifest.replace("\"version\": 2", "\"version\": 3")).unwrap();
     let e = Store::open(&root, Advice::Random).unwrap_err();
     assert!(
         matches!(

@@ -61,7 +61,7 @@ impl StoreWriterCore {
     // One argument per Python keyword; a struct would only move the list elsewhere.
     #[allow(clippy::too_many_arguments)]
     #[new]
-    #[pyo3(signature = (path, features_json, shard_bytes, allow_nan, overwrite, allow_empty, fsync))]
+    #[pyo3(signature = (path, features_json, shard_bytes, allow_nan, overwrite, allow_empty, fsync, stats = true))]
     fn new(
         py: Python<'_>,
         path: PathBuf,
@@ -71,6 +71,7 @@ impl StoreWriterCore {
         overwrite: bool,
         allow_empty: bool,
         fsync: bool,
+        stats: bool,
     ) -> PyResult<Self> {
         let schema = Schema::from_json(features_json).map_err(to_py)?;
         let opts = WriterOptions {
@@ -79,6 +80,7 @@ impl StoreWriterCore {
             overwrite,
             allow_empty,
             fsync,
+            stats,
         };
         let p = path.clone();
         let writer = py
@@ -207,6 +209,12 @@ impl StoreCore {
     #[getter]
     fn num_frames(&self) -> u64 {
         self.inner.num_frames()
+    }
+
+    /// The text of `stats.json` (size and checksum checked), or None without statistics.
+    fn stats_json(&self, py: Python<'_>) -> PyResult<Option<String>> {
+        let store = &*self.inner;
+        py.detach(|| store.stats_text()).map_err(to_py)
     }
 
     #[getter]
@@ -379,6 +387,14 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add(
         "STORE_FORMAT_VERSION",
         tempsample_core::store::FORMAT_VERSION,
+    )?;
+    m.add(
+        "STORE_READ_VERSIONS",
+        tempsample_core::store::READ_VERSIONS.to_vec(),
+    )?;
+    m.add(
+        "STORE_MAX_TASK_STATS_ELEMENTS",
+        tempsample_core::store::MAX_TASK_STATS_ELEMENTS,
     )?;
     Ok(())
 }

@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
-from typing import Any, Dict, List
+import warnings
+from typing import Any, Dict, List, Optional
 
 import numpy as np
+
+_STAT_KEYS = ("mean", "std", "min", "max")
 
 
 def _bytes(n: float) -> str:
@@ -17,12 +20,39 @@ def _bytes(n: float) -> str:
     return f"{n} B"  # pragma: no cover
 
 
+def _stats_summary(stats: Optional[Dict[str, Any]]) -> Optional[Dict[str, Any]]:
+    """Per feature: count, the overall range, mean of means, mean of stds; per-element values
+    for features of at most 8 elements."""
+    if stats is None:
+        return None
+    out: Dict[str, Any] = {}
+    for name, entry in stats["features"].items():
+        arrays = {k: np.asarray(entry[k], dtype=np.float64).reshape(-1) for k in _STAT_KEYS}
+        finite = all(np.isfinite(a).all() for a in arrays.values())
+        row: Dict[str, Any] = {
+            "count": int(entry["count"]),
+            "elements": int(arrays["mean"].size),
+            "finite": bool(finite),
+            "min": float(np.nanmin(arrays["min"])) if arrays["min"].size else None,
+            "max": float(np.nanmax(arrays["max"])) if arrays["max"].size else None,
+            "mean_of_means": float(np.nanmean(arrays["mean"])) if arrays["mean"].size else None,
+            "mean_of_stds": float(np.nanmean(arrays["std"])) if arrays["std"].size else None,
+        }
+        if arrays["mean"].size <= 8:
+            row["per_element"] = {k: [float(v) for v in a] for k, a in arrays.items()}
+        out[name] = row
+    return {"features": out, "tasks_with_stats": len(stats["tasks"])}
+
+
 def summarize(path: str) -> Dict[str, Any]:
     """The numbers ``inspect`` prints, as a JSON-able dict."""
     from tempsample_rs.store import Store
 
     store = Store.open(path)
     manifest = store.manifest
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN slices in nanmin & co.
+        stats = _stats_summary(store.stats)
     lengths = store.episode_lengths
     tasks = store.episode_tasks
     frames = np.bincount(tasks, weights=lengths, minlength=store.num_tasks).astype(np.int64)
@@ -63,7 +93,41 @@ def summarize(path: str) -> Dict[str, Any]:
             {"file": s["file"], "num_frames": s["num_frames"], "num_bytes": s["num_bytes"]}
             for s in manifest["shards"]
         ],
+        "stats": stats,
     }
+
+
+def _g(x: Optional[float]) -> str:
+    return "n/a" if x is None or not np.isfinite(x) else f"{x:.4g}"
+
+
+def _print_stats(stats: Optional[Dict[str, Any]]) -> None:
+    if stats is None:
+        print(
+            "\nstatistics: none (a version-1 store or written with stats=False; "
+            "tempsample_rs.stats.compute_stats computes them)"
+        )
+        return
+    print(f"\nstatistics (overall; per task for {stats['tasks_with_stats']} tasks in stats.json)")
+    feats = stats["features"]
+    if not feats:
+        return
+    width = max(len(n) for n in feats)
+    for name, f in feats.items():
+        line = f"  {name:<{width}}  n={f['count']:,}"
+        per = f.get("per_element")
+        if per is not None:
+            line += "  mean " + " ".join(_g(v) for v in per["mean"])
+            line += "  std " + " ".join(_g(v) for v in per["std"])
+            line += f"  range [{_g(f['min'])}, {_g(f['max'])}]"
+        else:
+            line += (
+                f"  {f['elements']} elements: range [{_g(f['min'])}, {_g(f['max'])}], "
+                f"mean of means {_g(f['mean_of_means'])}, mean std {_g(f['mean_of_stds'])}"
+            )
+        if not f["finite"]:
+            line += "  (non-finite values)"
+        print(line)
 
 
 def _print(info: Dict[str, Any], all_shards: bool) -> None:
@@ -104,6 +168,7 @@ def _print(info: Dict[str, Any], all_shards: bool) -> None:
             f"  shard size min {_bytes(sizes.min())}, median {_bytes(float(np.median(sizes)))}, "
             f"max {_bytes(sizes.max())}"
         )
+    _print_stats(info.get("stats"))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -120,9 +185,9 @@ def add_parser(subparsers: Any) -> None:
     """Registers ``inspect``."""
     p = subparsers.add_parser(
         "inspect",
-        help="summarize a store: tasks, imbalance, features, shards",
+        help="summarize a store: tasks, imbalance, features, shards, statistics",
         description="Summarize a trajectory store: tasks with episodes, frames and share, the "
-        "imbalance ratio (max/min frames per task), features and shards.",
+        "imbalance ratio (max/min frames per task), features, shards and feature statistics.",
     )
     p.add_argument("store", help="store directory")
     p.add_argument("--json", action="store_true", help="print JSON instead of tables")

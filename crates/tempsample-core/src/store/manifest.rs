@@ -9,11 +9,19 @@ use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
 use super::dtype::DType;
 use super::error::{Result, StoreError};
+use super::table;
 
 /// Value of the manifest's `format` field.
 pub const FORMAT_NAME: &str = "tempsample-store";
-/// The manifest / table / shard layout version this library writes and reads.
-pub const FORMAT_VERSION: u32 = 1;
+/// The manifest version this library writes. Version 2 is version 1 plus the optional
+/// `stats` entry (`stats.json`); both are read.
+pub const FORMAT_VERSION: u32 = 2;
+/// Manifest versions this library reads.
+pub const READ_VERSIONS: [u32; 2] = [1, 2];
+/// Version of the `episodes.bin` layout (unchanged since format version 1).
+pub const TABLE_VERSION: u32 = 1;
+/// Largest `manifest.json` we read: a store with 100,000 shards has a manifest of ~15 MB.
+pub const MAX_MANIFEST_BYTES: u64 = 256 << 20;
 pub const MANIFEST_FILE: &str = "manifest.json";
 pub const EPISODES_FILE: &str = "episodes.bin";
 pub const SHARDS_DIR: &str = "shards";
@@ -237,6 +245,16 @@ pub struct EpisodeTableEntry {
     pub xxh3_64: u64,
 }
 
+/// The statistics file (`stats.json`, format version 2): size and checksum, like a shard.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StatsEntry {
+    pub file: String,
+    pub num_bytes: u64,
+    #[serde(serialize_with = "ser_hex", deserialize_with = "de_hex")]
+    pub xxh3_64: u64,
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Totals {
@@ -261,6 +279,9 @@ pub struct Manifest {
     pub episodes: EpisodeTableEntry,
     pub shards: Vec<ShardEntry>,
     pub totals: Totals,
+    /// Per-feature statistics (version 2; absent in version 1 and when the writer skipped them).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stats: Option<StatsEntry>,
 }
 
 #[derive(Deserialize)]
@@ -286,12 +307,16 @@ impl Manifest {
                 expected: FORMAT_NAME.into(),
             });
         }
-        if header.version.as_u64() != Some(u64::from(FORMAT_VERSION)) {
+        let readable = header
+            .version
+            .as_u64()
+            .is_some_and(|v| READ_VERSIONS.iter().any(|&r| u64::from(r) == v));
+        if !readable {
             return Err(StoreError::UnsupportedFormat {
                 path: path.into(),
                 field: "version",
                 found: header.version.to_string(),
-                expected: FORMAT_VERSION.to_string(),
+                expected: READ_VERSIONS.map(|v| v.to_string()).join(" or "),
             });
         }
         let m: Manifest = serde_json::from_str(text).map_err(|e| StoreError::BadManifest {
@@ -368,19 +393,37 @@ impl Manifest {
                 return bad(format!("task name {:?} appears twice in tasks", task.name));
             }
         }
-        if self.episodes.file.contains("..") || self.episodes.file.starts_with('/') {
+        if let Err(why) = check_relative_path(&self.episodes.file) {
+            return bad(format!("episodes.file {:?} {why}", self.episodes.file));
+        }
+        let want_table = (table::HEADER_BYTES as u64).checked_add(
+            self.episodes
+                .num_episodes
+                .saturating_mul(table::ENTRY_BYTES as u64),
+        );
+        if want_table != Some(self.episodes.num_bytes) {
             return bad(format!(
-                "episodes.file {:?} leaves the store directory",
-                self.episodes.file
+                "episodes.num_bytes is {} but a table of {} episodes has {} bytes",
+                self.episodes.num_bytes,
+                self.episodes.num_episodes,
+                want_table.map_or("too many".into(), |b| b.to_string())
             ));
+        }
+        if let Some(st) = &self.stats {
+            if self.version < 2 {
+                return bad(format!(
+                    "a \"stats\" entry needs format version 2, the manifest says version {}",
+                    self.version
+                ));
+            }
+            if let Err(why) = check_relative_path(&st.file) {
+                return bad(format!("stats.file {:?} {why}", st.file));
+            }
         }
         let mut seen = std::collections::HashSet::with_capacity(self.shards.len());
         for (i, s) in self.shards.iter().enumerate() {
-            if s.file.contains("..") || s.file.starts_with('/') {
-                return bad(format!(
-                    "shards[{i}].file {:?} leaves the store directory",
-                    s.file
-                ));
+            if let Err(why) = check_relative_path(&s.file) {
+                return bad(format!("shards[{i}].file {:?} {why}", s.file));
             }
             if s.num_frames == 0 {
                 return bad(format!("shards[{i}] ({}) has num_frames 0", s.file));
@@ -392,6 +435,18 @@ impl Manifest {
         Ok(())
     }
 
+    /// Every file the manifest lists, as `(manifest field, relative path)`.
+    pub fn files(&self) -> Vec<(String, &str)> {
+        let mut out = vec![("episodes.file".to_string(), self.episodes.file.as_str())];
+        if let Some(st) = &self.stats {
+            out.push(("stats.file".to_string(), st.file.as_str()));
+        }
+        for (i, s) in self.shards.iter().enumerate() {
+            out.push((format!("shards[{i}].file"), s.file.as_str()));
+        }
+        out
+    }
+
     pub fn to_json_pretty(&self) -> String {
         let mut s = serde_json::to_string_pretty(self).expect("manifest serialises");
         s.push('\n');
@@ -399,9 +454,80 @@ impl Manifest {
     }
 }
 
+/// A manifest path must name a file strictly inside the store: relative, `/`-separated
+/// plain names only (no `..`, no `.`, no empty parts, no backslashes, no NUL). Symlinks are
+/// checked where the files are opened ([`confine`]).
+pub fn check_relative_path(file: &str) -> std::result::Result<(), String> {
+    if file.is_empty() {
+        return Err("is empty".into());
+    }
+    if file.starts_with('/') {
+        return Err("is an absolute path; paths must be relative to the store directory".into());
+    }
+    if file.contains('\\') || file.contains('\0') {
+        return Err("holds a backslash or NUL byte".into());
+    }
+    for part in file.split('/') {
+        match part {
+            "" => return Err("has an empty path component".into()),
+            "." => return Err("has a '.' component".into()),
+            ".." => return Err("leaves the store directory ('..')".into()),
+            _ => {}
+        }
+    }
+    Ok(())
+}
+
+/// Resolves `root/file` (symlinks included) and checks that it stays inside `root`, whose
+/// canonical form is `canonical_root`. A symlink that points inside the store is accepted;
+/// one that leads out of it is a `BadManifest` naming the manifest field. A file that does
+/// not exist is left for the caller to report as not found.
+pub fn confine(
+    manifest_path: &Path,
+    canonical_root: &Path,
+    root: &Path,
+    field: &str,
+    file: &str,
+) -> Result<()> {
+    let full = root.join(file);
+    match std::fs::canonicalize(&full) {
+        Ok(real) if real.starts_with(canonical_root) => Ok(()),
+        Ok(real) => Err(StoreError::BadManifest {
+            path: manifest_path.into(),
+            reason: format!(
+                "{field} {file:?} resolves to {}, outside the store directory {} \
+                 (a symlink leaving the store)",
+                real.display(),
+                canonical_root.display()
+            ),
+        }),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
+        Err(e) => Err(StoreError::io(full, "resolve", e)),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn relative_paths_are_confined() {
+        for ok in ["episodes.bin", "shards/shard-000000.safetensors", "a..b"] {
+            assert!(check_relative_path(ok).is_ok(), "{ok}");
+        }
+        for bad in [
+            "",
+            "/etc/passwd",
+            "../x",
+            "shards/../../x",
+            "./x",
+            "a//b",
+            "a\\b",
+            "x/..",
+        ] {
+            assert!(check_relative_path(bad).is_err(), "{bad}");
+        }
+    }
 
     #[test]
     fn schema_keeps_order_and_validates() {

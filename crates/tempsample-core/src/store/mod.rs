@@ -12,6 +12,7 @@ mod gather;
 mod manifest;
 mod reader;
 mod safetensors;
+mod stats;
 mod table;
 mod writer;
 
@@ -19,9 +20,15 @@ pub use dtype::DType;
 pub use error::{Result, StoreError};
 pub use gather::{FeatureRequest, GatherMeta, PARALLEL_MIN_BYTES};
 pub use manifest::{
-    shard_file_name, EpisodeTableEntry, Feature, Manifest, Schema, ShardEntry, Task, Totals,
-    EPISODES_FILE, FORMAT_NAME, FORMAT_VERSION, LOCK_FILE, MANIFEST_FILE, SHARDS_DIR,
+    check_relative_path, shard_file_name, EpisodeTableEntry, Feature, Manifest, Schema, ShardEntry,
+    StatsEntry, Task, Totals, EPISODES_FILE, FORMAT_NAME, FORMAT_VERSION, LOCK_FILE, MANIFEST_FILE,
+    MAX_MANIFEST_BYTES, READ_VERSIONS, SHARDS_DIR, TABLE_VERSION,
 };
 pub use reader::{Advice, Store};
+pub use safetensors::MAX_HEADER_BYTES;
+pub use stats::{
+    f16_to_f64, Moments, StatsAccumulator, MAX_TASK_STATS_ELEMENTS, STATS_FILE, STATS_FORMAT,
+    STATS_VERSION,
+};
 pub use table::Episode;
 pub use writer::{EpisodeData, StoreWriter, WriterOptions};

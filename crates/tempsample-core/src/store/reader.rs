@@ -10,7 +10,9 @@ use super::error::{Result, StoreError};
 use rayon::prelude::*;
 
 use super::fsutil::hash_file;
-use super::manifest::{Manifest, Schema, ShardEntry, LOCK_FILE, MANIFEST_FILE, SHARDS_DIR};
+use super::manifest::{
+    confine, Manifest, Schema, ShardEntry, LOCK_FILE, MANIFEST_FILE, MAX_MANIFEST_BYTES, SHARDS_DIR,
+};
 use super::safetensors::{check_header, header_len};
 use super::table::{self, Episode};
 use crate::parallel as pool;
@@ -139,7 +141,7 @@ impl Store {
             });
         }
         let mpath = root.join(MANIFEST_FILE);
-        let manifest_text = match fs::read_to_string(&mpath) {
+        let manifest_text = match read_capped(&mpath, MAX_MANIFEST_BYTES) {
             Ok(t) => t,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
                 return Err(match describe_incomplete(root) {
@@ -159,19 +161,29 @@ impl Store {
                     reason: "is not UTF-8 text".into(),
                 });
             }
+            Err(e) if e.kind() == std::io::ErrorKind::InvalidInput => {
+                return Err(StoreError::BadManifest {
+                    path: mpath,
+                    reason: e.to_string(),
+                });
+            }
             Err(e) => return Err(StoreError::io(mpath, "read", e)),
         };
         let manifest = Manifest::parse(&mpath, &manifest_text)?;
+        let canonical_root =
+            fs::canonicalize(root).map_err(|e| StoreError::io(root, "resolve", e))?;
 
+        confine(
+            &mpath,
+            &canonical_root,
+            root,
+            "episodes.file",
+            &manifest.episodes.file,
+        )?;
         let tpath = root.join(&manifest.episodes.file);
-        let table_bytes = fs::read(&tpath).map_err(|e| StoreError::io(&tpath, "open", e))?;
-        if table_bytes.len() as u64 != manifest.episodes.num_bytes {
-            return Err(StoreError::SizeMismatch {
-                path: tpath,
-                expected: manifest.episodes.num_bytes,
-                actual: table_bytes.len() as u64,
-            });
-        }
+        // Size first: a table that is not the size the manifest says is never read.
+        check_size(&tpath, manifest.episodes.num_bytes)?;
+        let table_bytes = read_exact_len(&tpath, manifest.episodes.num_bytes)?;
         let episodes = table::decode(&tpath, &table_bytes, manifest.episodes.num_episodes)?;
         check_episodes(&tpath, &manifest, &episodes)?;
         let mut starts = Vec::with_capacity(episodes.len() + 1);
@@ -182,15 +194,24 @@ impl Store {
             starts.push(at);
         }
 
-        let open_one = |entry: &ShardEntry| {
+        if let Some(st) = &manifest.stats {
+            confine(&mpath, &canonical_root, root, "stats.file", &st.file)?;
+            check_size(&root.join(&st.file), st.num_bytes)?;
+        }
+
+        let open_one = |(i, entry): (usize, &ShardEntry)| {
             let path = root.join(&entry.file);
-            let opened = open_shard(
-                &path,
-                &manifest.features,
-                entry.num_frames,
-                entry.num_bytes,
-                advice,
-            );
+            let field = format!("shards[{i}].file");
+            let opened =
+                confine(&mpath, &canonical_root, root, &field, &entry.file).and_then(|()| {
+                    open_shard(
+                        &path,
+                        &manifest.features,
+                        entry.num_frames,
+                        entry.num_bytes,
+                        advice,
+                    )
+                });
             (path, opened)
         };
         // Opening is a handful of syscalls per shard; with thousands of shards doing them on
@@ -201,8 +222,15 @@ impl Store {
             None
         };
         let opened: Vec<_> = match pool {
-            Some(p) => p.install(|| manifest.shards.par_iter().map(open_one).collect()),
-            None => manifest.shards.iter().map(open_one).collect(),
+            Some(p) => p.install(|| {
+                manifest
+                    .shards
+                    .par_iter()
+                    .enumerate()
+                    .map(open_one)
+                    .collect()
+            }),
+            None => manifest.shards.iter().enumerate().map(open_one).collect(),
         };
         let mut shards = Vec::with_capacity(manifest.shards.len());
         for (path, opened) in opened {
@@ -299,6 +327,9 @@ impl Store {
         };
         let e = &self.manifest.episodes;
         check(&self.root.join(&e.file), e.xxh3_64, e.num_bytes);
+        if let Some(st) = &self.manifest.stats {
+            check(&self.root.join(&st.file), st.xxh3_64, st.num_bytes);
+        }
         for (shard, entry) in self.shards.iter().zip(&self.manifest.shards) {
             if shard.map.is_some() {
                 check(&shard.path, entry.xxh3_64, entry.num_bytes);
@@ -309,6 +340,31 @@ impl Store {
 
     pub fn path(&self) -> &Path {
         &self.root
+    }
+
+    /// The text of `stats.json`, checked against the manifest's size and xxh3-64; `None` for a
+    /// store without statistics (format version 1, or written with `stats: false`).
+    pub fn stats_text(&self) -> Result<Option<String>> {
+        let Some(st) = &self.manifest.stats else {
+            return Ok(None);
+        };
+        let path = self.root.join(&st.file);
+        check_size(&path, st.num_bytes)?;
+        let bytes = read_exact_len(&path, st.num_bytes)?;
+        let hash = xxhash_rust::xxh3::xxh3_64(&bytes);
+        if hash != st.xxh3_64 {
+            return Err(StoreError::ChecksumMismatch {
+                path,
+                expected: st.xxh3_64,
+                actual: hash,
+            });
+        }
+        String::from_utf8(bytes)
+            .map(Some)
+            .map_err(|_| StoreError::BadManifest {
+                path,
+                reason: "is not UTF-8 text".into(),
+            })
     }
 
     pub fn manifest(&self) -> &Manifest {
@@ -471,6 +527,46 @@ fn check_episodes(path: &Path, m: &Manifest, episodes: &[Episode]) -> Result<()>
         ));
     }
     Ok(())
+}
+
+/// Reads a text file of at most `limit` bytes; a larger one is an error, never a huge read.
+fn read_capped(path: &Path, limit: u64) -> std::io::Result<String> {
+    use std::io::Read;
+    let mut text = String::new();
+    File::open(path)?
+        .take(limit + 1)
+        .read_to_string(&mut text)?;
+    if text.len() as u64 > limit {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            format!("is larger than {limit} bytes, the most a manifest may hold"),
+        ));
+    }
+    Ok(text)
+}
+
+/// The file at `path` must be exactly `expected` bytes long.
+fn check_size(path: &Path, expected: u64) -> Result<()> {
+    let len = fs::metadata(path)
+        .map_err(|e| StoreError::io(path, "open", e))?
+        .len();
+    if len != expected {
+        return Err(StoreError::SizeMismatch {
+            path: path.into(),
+            expected,
+            actual: len,
+        });
+    }
+    Ok(())
+}
+
+/// Reads exactly `len` bytes (a size already checked against the manifest and the file).
+fn read_exact_len(path: &Path, len: u64) -> Result<Vec<u8>> {
+    let file = File::open(path).map_err(|e| StoreError::io(path, "open", e))?;
+    let mut buf = vec![0u8; len as usize];
+    file.read_exact_at(&mut buf, 0)
+        .map_err(|e| StoreError::io(path, "read", e))?;
+    Ok(buf)
 }
 
 fn open_shard(

@@ -7,7 +7,7 @@
 use std::path::Path;
 
 use super::error::{Result, StoreError};
-use super::manifest::FORMAT_VERSION;
+use super::manifest::TABLE_VERSION;
 
 pub const MAGIC: &[u8; 8] = b"TSEPISOD";
 pub const HEADER_BYTES: usize = 24;
@@ -25,7 +25,7 @@ pub struct Episode {
 pub fn encode(episodes: &[Episode]) -> Vec<u8> {
     let mut out = Vec::with_capacity(HEADER_BYTES + ENTRY_BYTES * episodes.len());
     out.extend_from_slice(MAGIC);
-    out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
+    out.extend_from_slice(&TABLE_VERSION.to_le_bytes());
     out.extend_from_slice(&0u32.to_le_bytes());
     out.extend_from_slice(&(episodes.len() as u64).to_le_bytes());
     for e in episodes {
@@ -65,9 +65,9 @@ pub fn decode(path: &Path, bytes: &[u8], expected_count: u64) -> Result<Vec<Epis
         )));
     }
     let version = u32_at(bytes, 8);
-    if version != FORMAT_VERSION {
+    if version != TABLE_VERSION {
         return Err(bad(format!(
-            "table version is {version}, this library reads {FORMAT_VERSION}"
+            "table version is {version}, this library reads {TABLE_VERSION}"
         )));
     }
     let count = u64_at(bytes, 16);

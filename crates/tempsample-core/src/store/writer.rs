@@ -9,10 +9,11 @@ use super::dtype::DType;
 use super::error::{Result, StoreError};
 use super::fsutil::{fsync_dir, tmp_path, write_atomic, WriterLock};
 use super::manifest::{
-    shard_file_name, EpisodeTableEntry, Manifest, Schema, ShardEntry, Task, Totals, EPISODES_FILE,
-    FORMAT_NAME, FORMAT_VERSION, LOCK_FILE, MANIFEST_FILE, SHARDS_DIR,
+    shard_file_name, EpisodeTableEntry, Manifest, Schema, ShardEntry, StatsEntry, Task, Totals,
+    EPISODES_FILE, FORMAT_NAME, FORMAT_VERSION, LOCK_FILE, MANIFEST_FILE, SHARDS_DIR,
 };
 use super::safetensors::{encode_header, layout_order};
+use super::stats::{StatsAccumulator, STATS_FILE};
 use super::table::{self, Episode};
 
 /// Writer settings; see [`StoreWriter::create`].
@@ -29,6 +30,8 @@ pub struct WriterOptions {
     pub allow_empty: bool,
     /// fsync files and directories (turn off only for scratch data).
     pub fsync: bool,
+    /// Compute per-feature statistics while writing and store them as `stats.json`.
+    pub stats: bool,
 }
 
 impl Default for WriterOptions {
@@ -39,6 +42,7 @@ impl Default for WriterOptions {
             overwrite: false,
             allow_empty: false,
             fsync: true,
+            stats: true,
         }
     }
 }
@@ -74,6 +78,7 @@ pub struct StoreWriter {
     bufs: Vec<Vec<u8>>,
     buf_frames: u64,
     total_frames: u64,
+    stats: Option<StatsAccumulator>,
     state: State,
 }
 
@@ -85,6 +90,8 @@ fn is_store_file(name: &str) -> bool {
             | "manifest.json.tmp"
             | EPISODES_FILE
             | "episodes.bin.tmp"
+            | STATS_FILE
+            | "stats.json.tmp"
             | LOCK_FILE
             | SHARDS_DIR
     )
@@ -128,8 +135,10 @@ impl StoreWriter {
         let created_root = !root.exists();
         fs::create_dir_all(&root).map_err(|e| StoreError::io(&root, "create directory", e))?;
         let lock = WriterLock::acquire(&root, &root.join(LOCK_FILE))?;
+        let stats = opts.stats.then(|| StatsAccumulator::new(&schema));
         let mut w = StoreWriter {
             root,
+            stats,
             bufs: vec![Vec::new(); schema.0.len()],
             schema,
             opts,
@@ -304,6 +313,10 @@ impl StoreWriter {
             }
         };
 
+        let moments = self.stats.as_ref().map(|acc| {
+            let bytes: Vec<&[u8]> = ordered.iter().map(|d| d.bytes).collect();
+            acc.episode(&self.schema, frames, &bytes)
+        });
         let episode_bytes = frames * self.schema.frame_bytes();
         let buffered = self.buf_frames * self.schema.frame_bytes();
         if self.buf_frames > 0 && buffered + episode_bytes > self.opts.shard_bytes {
@@ -322,6 +335,9 @@ impl StoreWriter {
         });
         self.buf_frames += frames;
         self.total_frames += frames;
+        if let (Some(acc), Some(m)) = (&mut self.stats, &moments) {
+            acc.add(task_id, m);
+        }
         if self.buf_frames * self.schema.frame_bytes() >= self.opts.shard_bytes {
             self.flush_shard()?;
         }
@@ -479,6 +495,22 @@ impl StoreWriter {
         }
         let table_bytes = table::encode(&self.episodes);
         let table_hash = write_atomic(&self.root.join(EPISODES_FILE), &[&table_bytes], fsync)?;
+        // Before the manifest, which records its checksum: a crash leaves no valid store
+        // without its statistics.
+        let stats = match &self.stats {
+            Some(acc) => {
+                let mut text = serde_json::to_string(&acc.to_json(&self.schema, &self.tasks))
+                    .expect("stats serialise");
+                text.push('\n');
+                let xxh3_64 = write_atomic(&self.root.join(STATS_FILE), &[text.as_bytes()], fsync)?;
+                Some(StatsEntry {
+                    file: STATS_FILE.into(),
+                    num_bytes: text.len() as u64,
+                    xxh3_64,
+                })
+            }
+            None => None,
+        };
         let manifest = Manifest {
             format: FORMAT_NAME.into(),
             version: FORMAT_VERSION,
@@ -499,6 +531,7 @@ impl StoreWriter {
                 num_bytes: self.shards.iter().map(|s| s.num_bytes).sum(),
             },
             shards: std::mem::take(&mut self.shards),
+            stats,
         };
         if fsync {
             fsync_dir(&self.root)?;
@@ -529,6 +562,7 @@ impl StoreWriter {
             .map(|i| self.root.join(shard_file_name(i)))
             .collect();
         files.push(self.root.join(EPISODES_FILE));
+        files.push(self.root.join(STATS_FILE));
         let tmps: Vec<PathBuf> = files.iter().map(|p| tmp_path(p)).collect();
         files.extend(tmps);
         files.push(tmp_path(&self.root.join(MANIFEST_FILE)));

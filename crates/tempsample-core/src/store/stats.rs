@@ -1,0 +1,422 @@
+//! Per-feature statistics (`stats.json`): mean, std, min, max and count per element of every
+//! feature, over the whole store and per task, computed by the writer while it writes.
+//!
+//! Each episode is one chunk: its moments are computed exactly with two passes over the
+//! episode's rows (sum, then the sum of squared deviations from the chunk mean; both in f64),
+//! which is as stable as Welford's update and needs no division per value. Chunks are then
+//! combined with the pairwise formula of Chan, Golub and LeVeque:
+//! `n = na + nb`, `d = mb - ma`, `mean = ma + d nb / n`, `M2 = M2a + M2b + d^2 na nb / n`, so
+//! the error does not grow with the number of frames the way a running sum of squares does.
+//!
+//! Bool features are counted as 0 / 1 (the mean is the fraction true). A value that is NaN
+//! or infinite (only storable with `allow_nan`) makes its element's statistics non-finite;
+//! JSON has no such numbers, so they are written as `null`.
+
+use serde_json::{json, Map, Value};
+
+use super::dtype::DType;
+use super::manifest::{Schema, Task};
+
+/// Value of `stats.json`'s `format` field.
+pub const STATS_FORMAT: &str = "tempsample-stats";
+/// Layout version of `stats.json`.
+pub const STATS_VERSION: u32 = 1;
+/// File name of the statistics, relative to the store root.
+pub const STATS_FILE: &str = "stats.json";
+/// Per-task statistics are kept for features of at most this many elements per frame
+/// (state, action, proprioception). Per-pixel statistics of an image per task would cost
+/// `tasks x pixels` accumulators and make `stats.json` huge; such features get overall
+/// statistics only.
+pub const MAX_TASK_STATS_ELEMENTS: u64 = 1024;
+
+/// Count, mean, sum of squared deviations (`M2`), min and max of each element.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Moments {
+    pub count: u64,
+    pub mean: Vec<f64>,
+    pub m2: Vec<f64>,
+    pub min: Vec<f64>,
+    pub max: Vec<f64>,
+}
+
+/// Runs `$body` with `$get` bound to a decoder of element `i` of the little-endian bytes of
+/// `$dtype`, monomorphised per type so the inner loops carry no dtype branch.
+macro_rules! with_decoder {
+    ($dtype:expr, |$get:ident| $body:expr) => {{
+        macro_rules! le {
+            ($t:ty, $n:expr) => {
+                |b: &[u8], i: usize| {
+                    <$t>::from_le_bytes(b[i * $n..i * $n + $n].try_into().expect("element")) as f64
+                }
+            };
+        }
+        match $dtype {
+            DType::Bool => {
+                let $get = |b: &[u8], i: usize| f64::from(u8::from(b[i] != 0));
+                $body
+            }
+            DType::U8 => {
+                let $get = |b: &[u8], i: usize| f64::from(b[i]);
+                $body
+            }
+            DType::I8 => {
+                let $get = |b: &[u8], i: usize| f64::from(b[i] as i8);
+                $body
+            }
+            DType::U16 => {
+                let $get = le!(u16, 2);
+                $body
+            }
+            DType::I16 => {
+                let $get = le!(i16, 2);
+                $body
+            }
+            DType::U32 => {
+                let $get = le!(u32, 4);
+                $body
+            }
+            DType::I32 => {
+                let $get = le!(i32, 4);
+                $body
+            }
+            DType::U64 => {
+                let $get = le!(u64, 8);
+                $body
+            }
+            DType::I64 => {
+                let $get = le!(i64, 8);
+                $body
+            }
+            DType::F16 => {
+                let $get =
+                    |b: &[u8], i: usize| f16_to_f64(u16::from_le_bytes([b[2 * i], b[2 * i + 1]]));
+                $body
+            }
+            DType::F32 => {
+                let $get = le!(f32, 4);
+                $body
+            }
+            DType::F64 => {
+                let $get = le!(f64, 8);
+                $body
+            }
+        }
+    }};
+}
+
+/// IEEE half precision to f64 (exact: every f16 is representable).
+pub fn f16_to_f64(bits: u16) -> f64 {
+    let sign = if bits & 0x8000 != 0 { -1.0 } else { 1.0 };
+    let exp = i32::from((bits >> 10) & 0x1f);
+    let frac = f64::from(bits & 0x03ff);
+    let magnitude = match exp {
+        0 => frac * 2f64.powi(-24),
+        31 if frac == 0.0 => f64::INFINITY,
+        31 => f64::NAN,
+        _ => (1.0 + frac / 1024.0) * 2f64.powi(exp - 15),
+    };
+    sign * magnitude
+}
+
+impl Moments {
+    /// No values yet (count 0; mean and M2 zero, min +inf, max -inf).
+    pub fn empty(elements: usize) -> Moments {
+        Moments {
+            count: 0,
+            mean: vec![0.0; elements],
+            m2: vec![0.0; elements],
+            min: vec![f64::INFINITY; elements],
+            max: vec![f64::NEG_INFINITY; elements],
+        }
+    }
+
+    /// Exact two-pass moments of `frames` rows of `elements` values each.
+    pub fn of_rows(dtype: DType, bytes: &[u8], frames: u64, elements: usize) -> Moments {
+        debug_assert_eq!(
+            bytes.len() as u64,
+            frames * (elements * dtype.size()) as u64
+        );
+        with_decoder!(dtype, |get| Moments::of_rows_with(
+            get,
+            bytes,
+            frames as usize,
+            elements
+        ))
+    }
+
+    fn of_rows_with(
+        get: impl Fn(&[u8], usize) -> f64,
+        bytes: &[u8],
+        frames: usize,
+        elements: usize,
+    ) -> Moments {
+        let mut m = Moments::empty(elements);
+        if frames == 0 || elements == 0 {
+            return m;
+        }
+        let mut nan = vec![false; elements];
+        for t in 0..frames {
+            let row = t * elements;
+            for e in 0..elements {
+                let x = get(bytes, row + e);
+                m.mean[e] += x;
+                // `x < min` is false for NaN: track it apart so that it propagates.
+                nan[e] |= x.is_nan();
+                if x < m.min[e] {
+                    m.min[e] = x;
+                }
+                if x > m.max[e] {
+                    m.max[e] = x;
+                }
+            }
+        }
+        let n = frames as f64;
+        for (e, mean) in m.mean.iter_mut().enumerate() {
+            *mean /= n;
+            if nan[e] {
+                *mean = f64::NAN;
+                m.min[e] = f64::NAN;
+                m.max[e] = f64::NAN;
+            }
+        }
+        for t in 0..frames {
+            let row = t * elements;
+            for e in 0..elements {
+                let d = get(bytes, row + e) - m.mean[e];
+                m.m2[e] += d * d;
+            }
+        }
+        m.count = frames as u64;
+        m
+    }
+
+    /// Combines `other` into `self` (Chan et al.); both must have the same element count.
+    pub fn merge(&mut self, other: &Moments) {
+        if other.count == 0 {
+            return;
+        }
+        if self.count == 0 {
+            *self = other.clone();
+            return;
+        }
+        let (na, nb) = (self.count as f64, other.count as f64);
+        let n = na + nb;
+        for e in 0..self.mean.len() {
+            let d = other.mean[e] - self.mean[e];
+            self.mean[e] += d * (nb / n);
+            self.m2[e] += other.m2[e] + d * d * (na * nb / n);
+            // Keep NaN sticky: f64::min would drop it.
+            self.min[e] = if self.min[e].is_nan() || other.min[e].is_nan() {
+                f64::NAN
+            } else {
+                self.min[e].min(other.min[e])
+            };
+            self.max[e] = if self.max[e].is_nan() || other.max[e].is_nan() {
+                f64::NAN
+            } else {
+                self.max[e].max(other.max[e])
+            };
+        }
+        self.count += other.count;
+    }
+
+    /// Population standard deviation (ddof 0, as numpy's default and LeRobot's stats).
+    pub fn std(&self) -> Vec<f64> {
+        let n = self.count.max(1) as f64;
+        self.m2.iter().map(|&m2| (m2.max(0.0) / n).sqrt()).collect()
+    }
+
+    /// `{"count", "mean", "std", "min", "max"}` with nested lists in the feature's shape.
+    pub fn to_json(&self, shape: &[u64]) -> Value {
+        json!({
+            "count": self.count,
+            "mean": nest(&self.mean, shape),
+            "std": nest(&self.std(), shape),
+            "min": nest(&self.min, shape),
+            "max": nest(&self.max, shape),
+        })
+    }
+}
+
+/// `values` (C order) as nested JSON lists of `shape`; a scalar for `shape == []`.
+fn nest(values: &[f64], shape: &[u64]) -> Value {
+    let num = |x: f64| {
+        serde_json::Number::from_f64(x)
+            .map(Value::Number)
+            .unwrap_or(Value::Null)
+    };
+    match shape {
+        [] => num(values[0]),
+        [_] => Value::Array(values.iter().map(|&x| num(x)).collect()),
+        [n, rest @ ..] => {
+            let step = values.len() / *n as usize;
+            Value::Array(values.chunks_exact(step).map(|c| nest(c, rest)).collect())
+        }
+    }
+}
+
+/// The writer's running statistics: overall per feature, and per task for small features.
+#[derive(Clone, Debug)]
+pub struct StatsAccumulator {
+    overall: Vec<Moments>,
+    /// `[task][feature]`; `None` for features over [`MAX_TASK_STATS_ELEMENTS`].
+    per_task: Vec<Vec<Option<Moments>>>,
+    elements: Vec<usize>,
+}
+
+impl StatsAccumulator {
+    pub fn new(schema: &Schema) -> StatsAccumulator {
+        let elements: Vec<usize> = schema.0.iter().map(|f| f.elements() as usize).collect();
+        StatsAccumulator {
+            overall: elements.iter().map(|&e| Moments::empty(e)).collect(),
+            per_task: Vec::new(),
+            elements,
+        }
+    }
+
+    fn has_task_stats(elements: usize) -> bool {
+        elements as u64 <= MAX_TASK_STATS_ELEMENTS
+    }
+
+    /// Moments of one episode's features (schema order), to be [`add`](Self::add)ed once the
+    /// episode is accepted.
+    pub fn episode(&self, schema: &Schema, frames: u64, data: &[&[u8]]) -> Vec<Moments> {
+        schema
+            .0
+            .iter()
+            .zip(data)
+            .zip(&self.elements)
+            .map(|((f, bytes), &e)| Moments::of_rows(f.dtype, bytes, frames, e))
+            .collect()
+    }
+
+    /// Adds an episode's moments to its task's and to the overall statistics.
+    pub fn add(&mut self, task: u32, episode: &[Moments]) {
+        let task = task as usize;
+        while self.per_task.len() <= task {
+            let row = self
+                .elements
+                .iter()
+                .map(|&e| Self::has_task_stats(e).then(|| Moments::empty(e)))
+                .collect();
+            self.per_task.push(row);
+        }
+        for (i, m) in episode.iter().enumerate() {
+            self.overall[i].merge(m);
+            if let Some(t) = &mut self.per_task[task][i] {
+                t.merge(m);
+            }
+        }
+    }
+
+    /// The `stats.json` document (see `docs/store-format.md`).
+    pub fn to_json(&self, schema: &Schema, tasks: &[Task]) -> Value {
+        let feature_map = |moments: &[Option<&Moments>]| {
+            let mut map = Map::new();
+            for (f, m) in schema.0.iter().zip(moments) {
+                if let Some(m) = m {
+                    map.insert(f.name.clone(), m.to_json(&f.shape));
+                }
+            }
+            Value::Object(map)
+        };
+        let overall: Vec<Option<&Moments>> = self.overall.iter().map(Some).collect();
+        let mut per_task = Map::new();
+        for (i, t) in tasks.iter().enumerate() {
+            let row: Vec<Option<&Moments>> = match self.per_task.get(i) {
+                Some(r) => r.iter().map(Option::as_ref).collect(),
+                None => vec![None; schema.0.len()],
+            };
+            per_task.insert(t.name.clone(), feature_map(&row));
+        }
+        let count: u64 = self.overall.first().map_or(0, |m| m.count);
+        json!({
+            "format": STATS_FORMAT,
+            "version": STATS_VERSION,
+            "num_frames": count,
+            "max_task_stats_elements": MAX_TASK_STATS_ELEMENTS,
+            "features": feature_map(&overall),
+            "tasks": Value::Object(per_task),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn bytes_f64(v: &[f64]) -> Vec<u8> {
+        v.iter().flat_map(|x| x.to_le_bytes()).collect()
+    }
+
+    fn naive(v: &[f64], elements: usize) -> (Vec<f64>, Vec<f64>) {
+        let n = (v.len() / elements) as f64;
+        let mut mean = vec![0.0; elements];
+        for (i, x) in v.iter().enumerate() {
+            mean[i % elements] += x / n;
+        }
+        let mut var = vec![0.0; elements];
+        for (i, x) in v.iter().enumerate() {
+            var[i % elements] += (x - mean[i % elements]).powi(2) / n;
+        }
+        (mean, var.into_iter().map(f64::sqrt).collect())
+    }
+
+    #[test]
+    fn merge_of_chunks_equals_whole() {
+        // A large offset makes a naive sum-of-squares lose every digit of the variance.
+        let values: Vec<f64> = (0..600)
+            .map(|i| 1e9 + ((i * 7919) % 101) as f64 * 0.5)
+            .collect();
+        let whole = Moments::of_rows(DType::F64, &bytes_f64(&values), 300, 2);
+        let (mean, std) = naive(&values, 2);
+        for cut in [1usize, 7, 150, 299] {
+            let mut acc = Moments::empty(2);
+            let (a, b) = values.split_at(cut * 2);
+            acc.merge(&Moments::of_rows(DType::F64, &bytes_f64(a), cut as u64, 2));
+            acc.merge(&Moments::of_rows(
+                DType::F64,
+                &bytes_f64(b),
+                (300 - cut) as u64,
+                2,
+            ));
+            assert_eq!(acc.count, 300);
+            for e in 0..2 {
+                assert!((acc.mean[e] - mean[e]).abs() < 1e-6, "{cut} {e}");
+                assert!((acc.std()[e] - std[e]).abs() < 1e-6 * std[e], "{cut} {e}");
+                assert_eq!(acc.min[e], whole.min[e]);
+                assert_eq!(acc.max[e], whole.max[e]);
+            }
+        }
+    }
+
+    #[test]
+    fn decodes_every_dtype_and_propagates_nan() {
+        assert_eq!(f16_to_f64(0x3c00), 1.0);
+        assert_eq!(f16_to_f64(0xc000), -2.0);
+        assert_eq!(f16_to_f64(0x0001), 2f64.powi(-24));
+        assert_eq!(f16_to_f64(0x7c00), f64::INFINITY);
+        assert!(f16_to_f64(0x7e00).is_nan());
+        let m = Moments::of_rows(DType::I16, &[0xff, 0xff, 0x02, 0x00], 2, 1);
+        assert_eq!((m.mean[0], m.min[0], m.max[0]), (0.5, -1.0, 2.0));
+        let m = Moments::of_rows(DType::Bool, &[1, 0, 1, 1], 4, 1);
+        assert_eq!(m.mean[0], 0.75);
+        let m = Moments::of_rows(DType::F64, &bytes_f64(&[1.0, f64::NAN, 3.0]), 3, 1);
+        assert!(m.mean[0].is_nan() && m.min[0].is_nan() && m.max[0].is_nan());
+        let mut acc = Moments::of_rows(DType::F64, &bytes_f64(&[1.0]), 1, 1);
+        acc.merge(&m);
+        assert!(acc.min[0].is_nan());
+        assert_eq!(acc.to_json(&[])["min"], Value::Null);
+    }
+
+    #[test]
+    fn nests_in_the_feature_shape() {
+        let v: Vec<f64> = (0..6).map(f64::from).collect();
+        assert_eq!(nest(&v, &[2, 3]), json!([[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]]));
+        assert_eq!(nest(&v[..1], &[]), json!(0.0));
+        assert_eq!(
+            nest(&v, &[3, 1, 2]),
+            json!([[[0.0, 1.0]], [[2.0, 3.0]], [[4.0, 5.0]]])
+        );
+    }
+}
