@@ -240,7 +240,7 @@ class Normalizer:
         if not (isinstance(eps, (int, float)) and np.isfinite(eps) and eps > 0):
             raise InvalidArgumentError(f"eps must be a finite number > 0, got {eps!r}")
         per_feature: Mapping[str, Mapping[str, Any]] = stats["features"]
-        schema = (
+        schema: Mapping[str, Mapping[str, Any]] = (
             features
             if features is not None
             else {
@@ -362,26 +362,26 @@ class Normalizer:
             import torch
 
             dt = x.dtype if x.is_floating_point() else torch.float32
-            off = torch.as_tensor(self._offset[name], dtype=dt, device=x.device)
-            sc = torch.as_tensor(self._scale[name], dtype=dt, device=x.device)
-            x = x.to(dt)
-            return x * sc + off if inverse else (x - off) / sc
-        x = np.asarray(x)
-        if x.dtype.kind == "b":
+            t_off = torch.as_tensor(self._offset[name], dtype=dt, device=x.device)
+            t_sc = torch.as_tensor(self._scale[name], dtype=dt, device=x.device)
+            t = x.to(dt)
+            return t * t_sc + t_off if inverse else (t - t_off) / t_sc
+        arr = np.asarray(x)
+        if arr.dtype.kind == "b":
             raise InvalidArgumentError(f"{name}: bool arrays are not normalised")
-        work = self._work_dtype(x.dtype)
+        work = self._work_dtype(arr.dtype)
         off, sc = self._params(name, work)
-        if inplace and x.dtype == work and x.flags.writeable:
-            y = x
+        if inplace and arr.dtype == work and arr.flags.writeable:
+            y = arr
         else:
-            y = x.astype(work, copy=True)
+            y = arr.astype(work, copy=True)
         if inverse:
             np.multiply(y, sc, out=y)
             np.add(y, off, out=y)
         else:
             np.subtract(y, off, out=y)
             np.divide(y, sc, out=y)
-        if x.dtype == np.float16:
+        if arr.dtype == np.float16:
             return y.astype(np.float16)
         return y
 

@@ -20,6 +20,7 @@ the record and the byte offset.
 from __future__ import annotations
 
 import gzip
+import os
 import struct
 from pathlib import Path
 from typing import Any, Dict, Iterator, List, Optional, Tuple, Union
@@ -39,7 +40,17 @@ __all__ = [
     "parse_record",
     "parse_sequence_example",
     "read_records",
+    "DEFAULT_MAX_RECORD_BYTES",
 ]
+
+#: Largest record :func:`read_records` accepts by default. A length field is checked against
+#: it (and, for plain files, against the bytes left in the file) before anything is read, so
+#: a corrupt or hostile length claiming terabytes fails fast instead of allocating.
+DEFAULT_MAX_RECORD_BYTES = 1 << 30
+
+#: Records are read in pieces of at most this size, so a truncated (gzip) file whose length
+#: field claims more than it holds costs memory for what is there, not for the claim.
+_READ_PIECE = 16 << 20
 
 
 class TFRecordError(IngestError):
@@ -222,13 +233,42 @@ def masked_crc32c(data: Union[bytes, bytearray, memoryview]) -> int:
 # -- TFRecord framing -------------------------------------------------------------------------
 
 
-def read_records(path: Union[str, Path], *, verify_crc: bool = True) -> Iterator[bytes]:
+def _read_upto(f: Any, n: int) -> bytes:
+    """Up to ``n`` bytes, read in bounded pieces (``f.read(n)`` would allocate ``n`` up front)."""
+    if n <= _READ_PIECE:
+        return bytes(f.read(n))
+    parts = []
+    left = n
+    while left:
+        piece = f.read(min(left, _READ_PIECE))
+        if not piece:
+            break
+        parts.append(piece)
+        left -= len(piece)
+    return b"".join(parts)
+
+
+def read_records(
+    path: Union[str, Path],
+    *,
+    verify_crc: bool = True,
+    max_record_bytes: int = DEFAULT_MAX_RECORD_BYTES,
+) -> Iterator[bytes]:
     """Yields the records of a TFRecord file (plain or GZIP) in order.
 
+    Args:
+        path: The file.
+        verify_crc: Check the length and data CRCs.
+        max_record_bytes: Largest record accepted (default 1 GiB). For plain files a record
+            must also fit in what is left of the file; both are checked before reading it.
+
     Raises:
-        TFRecordError: a truncated header or record, or a length/data CRC mismatch (the
-            message names the file, the record number and its byte offset).
+        TFRecordError: a truncated header or record, a length/data CRC mismatch, or a length
+            over the limit (the message names the file, the record number, its byte offset
+            and the claimed length).
     """
+    if isinstance(max_record_bytes, bool) or not isinstance(max_record_bytes, int):
+        raise TypeError(f"max_record_bytes must be an int, got {max_record_bytes!r}")
     path = Path(path)
     try:
         raw = open(path, "rb")
@@ -237,7 +277,9 @@ def read_records(path: Union[str, Path], *, verify_crc: bool = True) -> Iterator
     with raw:
         magic = raw.read(2)
         raw.seek(0)
-        f: Any = gzip.GzipFile(fileobj=raw) if magic == b"\x1f\x8b" else raw
+        compressed = magic == b"\x1f\x8b"
+        f: Any = gzip.GzipFile(fileobj=raw) if compressed else raw
+        file_size = None if compressed else os.fstat(raw.fileno()).st_size
         offset = 0
         index = 0
         while True:
@@ -259,8 +301,20 @@ def read_records(path: Union[str, Path], *, verify_crc: bool = True) -> Iterator
                     f"{path}: record {index} at byte {offset}: length CRC mismatch (corrupt "
                     "file or not a TFRecord file)"
                 )
+            if length > max_record_bytes:
+                raise TFRecordError(
+                    f"{path}: record {index} at byte {offset}: length field claims {length} "
+                    f"bytes, more than max_record_bytes={max_record_bytes} (corrupt file? "
+                    "pass a larger max_record_bytes for genuinely huge records)"
+                )
+            if file_size is not None and offset + 12 + length + 4 > file_size:
+                raise TFRecordError(
+                    f"{path}: record {index} at byte {offset}: truncated record (the length "
+                    f"field claims {length} bytes, only {max(file_size - offset - 16, 0)} "
+                    f"remain in the {file_size}-byte file)"
+                )
             try:
-                body = f.read(length + 4)
+                body = _read_upto(f, length + 4)
             except (OSError, EOFError) as exc:
                 raise TFRecordError(f"{path}: record {index} at byte {offset}: {exc}") from None
             if len(body) < length + 4:

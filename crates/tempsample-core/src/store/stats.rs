@@ -29,6 +29,10 @@ pub const STATS_FILE: &str = "stats.json";
 /// statistics only.
 pub const MAX_TASK_STATS_ELEMENTS: u64 = 1024;
 
+/// Elements whose accumulators are updated together over all frames of a chunk (tens of KB:
+/// they stay in L1/L2).
+const BLOCK: usize = 1024;
+
 /// Count, mean, sum of squared deviations (`M2`), min and max of each element.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Moments {
@@ -130,18 +134,23 @@ impl Moments {
         }
     }
 
-    /// Exact two-pass moments of `frames` rows of `elements` values each.
+    /// Exact moments of `frames` rows of `elements` values each.
     pub fn of_rows(dtype: DType, bytes: &[u8], frames: u64, elements: usize) -> Moments {
         debug_assert_eq!(
             bytes.len() as u64,
             frames * (elements * dtype.size()) as u64
         );
-        with_decoder!(dtype, |get| Moments::of_rows_with(
-            get,
-            bytes,
-            frames as usize,
-            elements
-        ))
+        let (b, t, e) = (bytes, frames as usize, elements);
+        match dtype {
+            DType::Bool => narrow_moments::<u8, 1>(b, t, e, 0, |c| u8::from(c[0] != 0)),
+            DType::U8 => narrow_moments::<u8, 1>(b, t, e, 0, |c| c[0]),
+            DType::I8 => narrow_moments::<u8, 1>(b, t, e, 128, |c| c[0] ^ 0x80),
+            DType::U16 => narrow_moments::<u16, 2>(b, t, e, 0, u16::from_le_bytes),
+            DType::I16 => {
+                narrow_moments::<u16, 2>(b, t, e, 32768, |c| u16::from_le_bytes(c) ^ 0x8000)
+            }
+            _ => with_decoder!(dtype, |get| Moments::of_rows_with(get, b, t, e)),
+        }
     }
 
     fn of_rows_with(
@@ -155,35 +164,48 @@ impl Moments {
             return m;
         }
         let mut nan = vec![false; elements];
-        for t in 0..frames {
-            let row = t * elements;
-            for e in 0..elements {
-                let x = get(bytes, row + e);
-                m.mean[e] += x;
-                // `x < min` is false for NaN: track it apart so that it propagates.
-                nan[e] |= x.is_nan();
-                if x < m.min[e] {
-                    m.min[e] = x;
-                }
-                if x > m.max[e] {
-                    m.max[e] = x;
+        // Element blocks outside, frames inside: the accumulators stay in cache (an image's
+        // would not, and streaming them once per frame is what costs).
+        for first in (0..elements).step_by(BLOCK) {
+            let last = (first + BLOCK).min(elements);
+            for t in 0..frames {
+                let row = t * elements + first;
+                let stats = m.mean[first..last]
+                    .iter_mut()
+                    .zip(&mut m.min[first..last])
+                    .zip(&mut m.max[first..last])
+                    .zip(&mut nan[first..last]);
+                for (e, (((sum, lo), hi), nan)) in stats.enumerate() {
+                    let x = get(bytes, row + e);
+                    *sum += x;
+                    // `x < min` is false for NaN: track it apart so that it propagates.
+                    *nan |= x.is_nan();
+                    if x < *lo {
+                        *lo = x;
+                    }
+                    if x > *hi {
+                        *hi = x;
+                    }
                 }
             }
         }
         let n = frames as f64;
-        for (e, mean) in m.mean.iter_mut().enumerate() {
+        let stats = m.mean.iter_mut().zip(&mut m.min).zip(&mut m.max).zip(&nan);
+        for (((mean, lo), hi), &nan) in stats {
             *mean /= n;
-            if nan[e] {
-                *mean = f64::NAN;
-                m.min[e] = f64::NAN;
-                m.max[e] = f64::NAN;
+            if nan {
+                (*mean, *lo, *hi) = (f64::NAN, f64::NAN, f64::NAN);
             }
         }
-        for t in 0..frames {
-            let row = t * elements;
-            for e in 0..elements {
-                let d = get(bytes, row + e) - m.mean[e];
-                m.m2[e] += d * d;
+        for first in (0..elements).step_by(BLOCK) {
+            let last = (first + BLOCK).min(elements);
+            for t in 0..frames {
+                let row = t * elements + first;
+                let acc = m.m2[first..last].iter_mut().zip(&m.mean[first..last]);
+                for (e, (m2, mean)) in acc.enumerate() {
+                    let d = get(bytes, row + e) - mean;
+                    *m2 += d * d;
+                }
             }
         }
         m.count = frames as u64;
@@ -201,21 +223,29 @@ impl Moments {
         }
         let (na, nb) = (self.count as f64, other.count as f64);
         let n = na + nb;
-        for e in 0..self.mean.len() {
-            let d = other.mean[e] - self.mean[e];
-            self.mean[e] += d * (nb / n);
-            self.m2[e] += other.m2[e] + d * d * (na * nb / n);
-            // Keep NaN sticky: f64::min would drop it.
-            self.min[e] = if self.min[e].is_nan() || other.min[e].is_nan() {
+        let (wb, wab) = (nb / n, na * nb / n);
+        for (mean, (m2, (&mb, &m2b))) in self
+            .mean
+            .iter_mut()
+            .zip(self.m2.iter_mut().zip(other.mean.iter().zip(&other.m2)))
+        {
+            let d = mb - *mean;
+            *mean += d * wb;
+            *m2 += m2b + d * d * wab;
+        }
+        // Keep NaN sticky: f64::min / max would drop it.
+        let pick = |a: f64, b: f64, f: fn(f64, f64) -> f64| {
+            if a.is_nan() || b.is_nan() {
                 f64::NAN
             } else {
-                self.min[e].min(other.min[e])
-            };
-            self.max[e] = if self.max[e].is_nan() || other.max[e].is_nan() {
-                f64::NAN
-            } else {
-                self.max[e].max(other.max[e])
-            };
+                f(a, b)
+            }
+        };
+        for (lo, &b) in self.min.iter_mut().zip(&other.min) {
+            *lo = pick(*lo, b, f64::min);
+        }
+        for (hi, &b) in self.max.iter_mut().zip(&other.max) {
+            *hi = pick(*hi, b, f64::max);
         }
         self.count += other.count;
     }
@@ -253,6 +283,123 @@ fn nest(values: &[f64], shape: &[u64]) -> Value {
             Value::Array(values.chunks_exact(step).map(|c| nest(c, rest)).collect())
         }
     }
+}
+
+/// 8- and 16-bit values as the unsigned type the accumulation runs in. The narrow native
+/// min/max and 32-bit sums vectorise even at the x86-64 baseline (SSE2), where 64-bit min,
+/// max and multiply do not: about 10x faster than the f64 path on images.
+trait Narrow: Copy + Ord + Default {
+    const LO: Self;
+    const HI: Self;
+    /// Run accumulator of `x^2`: u32 for u8 (65025 * 65536 frames < 2^32), u64 for u16.
+    type Sq: Copy + Default + std::ops::AddAssign + Into<u64>;
+    fn wide(self) -> u32;
+    fn sq(self) -> Self::Sq;
+}
+
+impl Narrow for u8 {
+    const LO: u8 = u8::MIN;
+    const HI: u8 = u8::MAX;
+    type Sq = u32;
+    fn wide(self) -> u32 {
+        u32::from(self)
+    }
+    fn sq(self) -> u32 {
+        u32::from(self) * u32::from(self)
+    }
+}
+
+impl Narrow for u16 {
+    const LO: u16 = u16::MIN;
+    const HI: u16 = u16::MAX;
+    type Sq = u64;
+    fn wide(self) -> u32 {
+        u32::from(self)
+    }
+    fn sq(self) -> u64 {
+        u64::from(u32::from(self) * u32::from(self))
+    }
+}
+
+/// Exact one-pass moments of 8/16-bit integers: `decode` maps each element to an unsigned
+/// `U` (signed types shifted by `shift`, which is subtracted again; the variance does not
+/// change under a shift). Integer sums of `x` and `x^2` cannot round, and
+/// `M2 = (n sum(x^2) - sum(x)^2) / n` is exact in 128-bit arithmetic.
+fn narrow_moments<U: Narrow, const W: usize>(
+    bytes: &[u8],
+    frames: usize,
+    elements: usize,
+    shift: u32,
+    decode: impl Fn([u8; W]) -> U,
+) -> Moments {
+    // Frames per run of 32-bit sums: 65535 * 65536 < 2^32.
+    const RUN: usize = 1 << 16;
+    let mut m = Moments::empty(elements);
+    if frames == 0 || elements == 0 {
+        return m;
+    }
+    let mut sum = vec![0u64; elements];
+    let mut sq = vec![0u64; elements];
+    let mut lo = vec![U::HI; elements];
+    let mut hi = vec![U::LO; elements];
+    let width = BLOCK.min(elements);
+    let (mut x, mut rs, mut rq) = (
+        vec![U::default(); width],
+        vec![0u32; width],
+        vec![U::Sq::default(); width],
+    );
+    let row_bytes = elements * W;
+    for first in (0..elements).step_by(BLOCK) {
+        let last = (first + BLOCK).min(elements);
+        let n = last - first;
+        let (lo, hi) = (&mut lo[first..last], &mut hi[first..last]);
+        for run in bytes.chunks(row_bytes * RUN) {
+            rs[..n].fill(0);
+            rq[..n].fill(U::Sq::default());
+            for row in run.chunks_exact(row_bytes) {
+                let src = row[first * W..last * W].chunks_exact(W);
+                for (v, c) in x[..n].iter_mut().zip(src) {
+                    *v = decode(c.try_into().expect("W bytes"));
+                }
+                let acc = lo.iter_mut().zip(hi.iter_mut()).zip(&mut rs[..n]);
+                for (((l, h), s), &v) in acc.zip(&x[..n]) {
+                    *l = (*l).min(v);
+                    *h = (*h).max(v);
+                    *s += v.wide();
+                }
+                for (q, &v) in rq[..n].iter_mut().zip(&x[..n]) {
+                    *q += v.sq();
+                }
+            }
+            for ((t, tq), (&s, &q)) in sum[first..last]
+                .iter_mut()
+                .zip(&mut sq[first..last])
+                .zip(rs[..n].iter().zip(&rq[..n]))
+            {
+                *t += u64::from(s);
+                *tq += q.into();
+            }
+        }
+    }
+    let nf = frames as f64;
+    let n = frames as u128;
+    let out = m
+        .mean
+        .iter_mut()
+        .zip(&mut m.m2)
+        .zip(m.min.iter_mut().zip(&mut m.max));
+    for (((mean, m2), (min, max)), (((&s, &q), &l), &h)) in
+        out.zip(sum.iter().zip(&sq).zip(&lo).zip(&hi))
+    {
+        let (s, q) = (u128::from(s), u128::from(q));
+        // The shift comes off the exact sum, before the one rounding division.
+        *mean = (s as i128 - n as i128 * i128::from(shift)) as f64 / nf;
+        *m2 = (n * q - s * s) as f64 / nf;
+        *min = f64::from(l.wide()) - f64::from(shift);
+        *max = f64::from(h.wide()) - f64::from(shift);
+    }
+    m.count = frames as u64;
+    m
 }
 
 /// The writer's running statistics: overall per feature, and per task for small features.
@@ -401,6 +548,25 @@ mod tests {
         assert_eq!((m.mean[0], m.min[0], m.max[0]), (0.5, -1.0, 2.0));
         let m = Moments::of_rows(DType::Bool, &[1, 0, 1, 1], 4, 1);
         assert_eq!(m.mean[0], 0.75);
+        // The integer path agrees with the float path.
+        let v: Vec<u8> = (0..300u32).map(|i| ((i * 7919) % 251) as u8).collect();
+        let fast = Moments::of_rows(DType::U8, &v, 100, 3);
+        let as_f64: Vec<u8> = v.iter().flat_map(|&b| f64::from(b).to_le_bytes()).collect();
+        let slow = Moments::of_rows(DType::F64, &as_f64, 100, 3);
+        for e in 0..3 {
+            assert!((fast.mean[e] - slow.mean[e]).abs() < 1e-12);
+            assert!((fast.m2[e] - slow.m2[e]).abs() < 1e-9 * slow.m2[e]);
+            assert_eq!((fast.min[e], fast.max[e]), (slow.min[e], slow.max[e]));
+        }
+        let v: Vec<u8> = [-32768i16, 32767, -1]
+            .iter()
+            .flat_map(|x| x.to_le_bytes())
+            .collect();
+        let m = Moments::of_rows(DType::I16, &v, 3, 1);
+        assert_eq!(
+            (m.min[0], m.max[0], m.mean[0]),
+            (-32768.0, 32767.0, -2.0 / 3.0)
+        );
         let m = Moments::of_rows(DType::F64, &bytes_f64(&[1.0, f64::NAN, 3.0]), 3, 1);
         assert!(m.mean[0].is_nan() && m.min[0].is_nan() && m.max[0].is_nan());
         let mut acc = Moments::of_rows(DType::F64, &bytes_f64(&[1.0]), 1, 1);
