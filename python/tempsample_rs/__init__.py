@@ -8,15 +8,20 @@ from tempsample_rs._core import IndexSampler, Schedule, TaskMixture, __version__
 from tempsample_rs.errors import *  # noqa: F401,F403
 from tempsample_rs.errors import __all__ as _error_names
 from tempsample_rs.mixtures import task_sizes
+from tempsample_rs.stats import Normalizer, compute_stats, normalize_arrays, unnormalize
 from tempsample_rs.store import Store, StoreWriter
 
 __all__ = [
     "IndexSampler",
+    "Normalizer",
     "Schedule",
     "Store",
     "StoreWriter",
     "TaskMixture",
     "__version__",
+    "compute_stats",
+    "normalize_arrays",
+    "unnormalize",
     "rank_slice",
     "task_sizes",
     *_error_names,

@@ -442,6 +442,12 @@ def _read_raw(path: str, topics: Sequence[str]) -> Tuple[Dict[str, Dict[str, str
     """Metadata records, per-topic decoded messages with times, and the file's channels."""
     from mcap.reader import make_reader
 
+    from tempsample_rs.ingest.mcap_limits import check_mcap_record_sizes
+
+    # Length fields are checked before the mcap reader allocates what they claim; a file cut
+    # short is left to the reader, whose EndOfFile the caller reports as truncated.
+    check_mcap_record_sizes(path, allow_truncated=True)
+
     metadata: Dict[str, Dict[str, str]] = {}
     msgs: Dict[str, List[Tuple[int, int, Any]]] = {t: [] for t in topics}
     channels: Dict[str, str] = {}
