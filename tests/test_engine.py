@@ -280,3 +280,12 @@ def test_fork_after_parallel_use_does_not_hang():
     p.join(timeout=60)
     assert p.exitcode == 0, "child hung or died"
     assert q.get(timeout=5) == expect
+
+
+def test_core_import_pulls_in_no_heavy_framework():
+    import subprocess
+    import sys
+
+    code = "import sys, tempsample_rs; print(sorted({'torch', 'mujoco', 'pyarrow'} & set(sys.modules)))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
