@@ -286,6 +286,7 @@ def test_core_import_pulls_in_no_heavy_framework():
     import subprocess
     import sys
 
-    code = "import sys, tempsample_rs; print(sorted({'torch', 'mujoco', 'pyarrow'} & set(sys.modules)))"
+    heavy = "{'torch', 'mujoco', 'pyarrow'}"
+    code = f"import sys, tempsample_rs; print(sorted({heavy} & set(sys.modules)))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
