@@ -54,7 +54,7 @@ def test_experiment_writes_page_plot_and_runs(experiment, capsys):
     assert "| random | " in page and "| cosine_warm | " in page
     assert "Wilson 95%" in page and "low mean" in page
     assert (root / "docs" / "panda.png").stat().st_size > 1000
-    runs = sorted((root / "cache" / "runs").glob("*.json"))
+    runs = sorted((root / "cache" / "runs").glob("*_seed*.json"))
     assert len(runs) == 2
     record = json.loads(runs[0].read_text())
     assert set(record["per_task"]) == {"press_button", "open_drawer"}
@@ -66,11 +66,12 @@ def test_experiment_writes_page_plot_and_runs(experiment, capsys):
 
 def test_rerun_reuses_cached_runs(experiment, capsys):
     root, argv = experiment
-    before = {p.name: p.stat().st_mtime_ns for p in (root / "cache" / "runs").glob("*.json")}
+    before = {p.name: p.stat().st_mtime_ns for p in (root / "cache" / "runs").glob("*_seed*")}
     assert _experiment(argv) == 0
-    after = {p.name: p.stat().st_mtime_ns for p in (root / "cache" / "runs").glob("*.json")}
+    after = {p.name: p.stat().st_mtime_ns for p in (root / "cache" / "runs").glob("*_seed*")}
     assert before == after
-    assert "2 reused from the cache" in (root / "docs" / "panda.md").read_text()
+    page = (root / "docs" / "panda.md").read_text()
+    assert "2 reused from the cache; the invocation that trained the last 2 of them took" in page
 
 
 def test_sim_eval_prints_per_task_success(experiment, capsys):

@@ -462,7 +462,12 @@ def run_panda_experiment(
     pool = _Pool(workers)
     try:
         counts = config.demo_counts()
+        have = sum(
+            min(n, len(_existing_demos(cache / "demos", t, config.demo_seed)))
+            for t, n in counts.items()
+        )
         files = ensure_demos(cache / "demos", counts, config.demo_seed, pool, progress)
+        recorded = len(files) - have
         store_path = ensure_store(files, cache / "stores", progress)
         store = Store.open(store_path)
         data = {}
@@ -549,6 +554,13 @@ def run_panda_experiment(
         (s, d): i for i, (s, d) in enumerate((s, d) for s in config.samplers for d in config.seeds)
     }
     records.sort(key=lambda r: order[(r["sampler"], r["seed"])])
+    # The wall time of the invocation that trained runs is kept beside them, so a page rewritten
+    # later from the cache still reports what the experiment cost.
+    wall_file = run_dir / f"wall_{_digest(sorted(r['key'] for r in records))}.json"
+    if jobs:
+        trained = {"seconds": time.perf_counter() - t0, "trained": len(jobs), "workers": workers}
+        wall_file.write_text(json.dumps(trained))
+    first = json.loads(wall_file.read_text()) if wall_file.exists() else None
     return {
         "config": dataclasses.asdict(config),
         "store": store_path,
@@ -556,6 +568,8 @@ def run_panda_experiment(
         "runs": records,
         "cached": cached,
         "seconds": time.perf_counter() - t0,
+        "training_invocation": first,
+        "demos_recorded": recorded,
     }
 
 
@@ -652,8 +666,9 @@ def _plot(results: Mapping[str, Any], path: str) -> None:
         e = summary[s]
         x = np.arange(len(tasks)) + (i - (len(samplers) - 1) / 2) * width
         rate = np.array([e["tasks"][t][0] / e["tasks"][t][1] for t in tasks])
-        lo = rate - np.array([e["tasks"][t][2] for t in tasks])
-        hi = np.array([e["tasks"][t][3] for t in tasks]) - rate
+        # Clipped at 0: at a rate of 0 or 1 the interval's end equals it up to rounding.
+        lo = np.maximum(0.0, rate - np.array([e["tasks"][t][2] for t in tasks]))
+        hi = np.maximum(0.0, np.array([e["tasks"][t][3] for t in tasks]) - rate)
         ax1.bar(x, 100 * rate, width, yerr=100 * np.stack([lo, hi]), label=s, color=cmap(i),
                 capsize=2, error_kw={"lw": 0.8})  # fmt: skip
     ax1.set_xticks(np.arange(len(tasks)), tasks, rotation=20, ha="right")
@@ -667,6 +682,7 @@ def _plot(results: Mapping[str, Any], path: str) -> None:
         x = np.arange(len(groups)) + (i - (len(samplers) - 1) / 2) * width
         rate = np.array([e[g][0] / e[g][1] for g in groups])
         err = np.stack([rate - [e[g][2] for g in groups], [e[g][3] for g in groups] - rate])
+        err = np.maximum(0.0, err)
         ax2.bar(x, 100 * rate, width, yerr=100 * err, color=cmap(i), capsize=2,
                 error_kw={"lw": 0.8})  # fmt: skip
     ax2.set_xticks(np.arange(len(groups)), [f"{g}-resource" for g in groups])
@@ -717,7 +733,11 @@ def write_results(
         "```",
         "",
         f"Wall time: {wall_seconds / 60:.1f} min ({len(results['runs'])} runs, "
-        f"{results['cached']} reused from the cache). Machine: {_environment()}.",
+        f"{results['cached']} reused from the cache{_first_wall(results)}; "
+        f"{results.get('demos_recorded', 0)} of "
+        f"{sum(d['demos'] for d in results['data'].values())} demos recorded by this "
+        "invocation, the rest reused). "
+        f"Machine: {_environment()}.",
         "",
         "## Setup",
         "",
@@ -793,6 +813,16 @@ def write_results(
     page = out / f"{name}.md"
     page.write_text("\n".join(lines))
     return str(page)
+
+
+def _first_wall(results: Mapping[str, Any]) -> str:
+    first = results.get("training_invocation")
+    if not results.get("cached") or not first:
+        return ""
+    return (
+        f"; the invocation that trained the last {first['trained']} of them took "
+        f"{first['seconds'] / 60:.1f} min on {first['workers']} worker processes"
+    )
 
 
 def _low_share(results: Mapping[str, Any], sampler: str) -> float:
