@@ -1016,6 +1016,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     )
     add_config_args(p, PandaConfig())
     p.add_argument("--out", default="docs/results", help="folder of panda.md and panda.png")
+    p.add_argument("--page-name", default="panda", help="page file name (default panda: .md/.png)")
     p.add_argument("--cache-dir", default="runs/panda", help="demos, stores, finished runs")
     p.set_defaults(func=_run_cli)
 
@@ -1029,8 +1030,10 @@ def _run_cli(args: argparse.Namespace) -> int:
     extra = [] if args.out == "docs/results" else ["--out", args.out]
     if args.cache_dir != "runs/panda":
         extra += ["--cache-dir", args.cache_dir]
+    if args.page_name != "panda":
+        extra += ["--page-name", args.page_name]
     command = command_line("tempsample experiment panda", config, PandaConfig(), extra)
-    page = write_results(results, args.out, command, time.perf_counter() - t0)
+    page = write_results(results, args.out, command, time.perf_counter() - t0, name=args.page_name)
     print(format_table(results, markdown=False))
     print(f"wrote {page} in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
     return 0
