@@ -785,9 +785,12 @@ def write_results(
         "## Results",
         "",
         "Success rate (%) per task, pooled over seeds, with Wilson 95% intervals `[lo, hi]`; "
-        "group means weight each task equally.",
+        "group means weight each task equally. The intervals count evaluation episodes as "
+        "independent trials: they cover rollout noise, not the spread between training seeds, "
+        "which the `seed spread` column (std of the per-seed means of all tasks, points) and "
+        "the per-seed table show.",
         "",
-        format_table(results),
+        _with_seed_spread(format_table(results), summary),
         "",
         f"![success per task and group]({png.name})",
         "",
@@ -842,6 +845,15 @@ def _low_share(results: Mapping[str, Any], sampler: str) -> float:
     return float(probs[low].sum())
 
 
+def _with_seed_spread(table: str, summary: Mapping[str, Any]) -> str:
+    lines = table.splitlines()
+    lines[0] += " seed spread |"
+    lines[1] += "---|"
+    for i, e in enumerate(summary.values()):
+        lines[2 + i] += f" {100 * float(np.std(e['seed_means']['all'])):.0f} |"
+    return "\n".join(lines)
+
+
 def _observations(summary: Mapping[str, Any]) -> List[str]:
     """Generated, not hand-written: rankings and which differences the intervals resolve."""
     out: List[str] = []
@@ -854,8 +866,9 @@ def _observations(summary: Mapping[str, Any]) -> List[str]:
         b = cells[best]
         overlapping = [s for s in ranked[1:] if cells[s][3] >= b[2]]
         text = ", ".join(f"`{s}` {100 * cells[s][0] / cells[s][1]:.0f}%" for s in ranked)
+        label = "overall mean" if g == "all" else f"{g}-resource mean"
         out.append(
-            f"- {g}-resource mean, best to worst: {text}. The best (`{best}`) is "
+            f"- {label}, best to worst: {text}. The best (`{best}`) is "
             + (
                 "not separated from "
                 + ", ".join(f"`{s}`" for s in overlapping)
