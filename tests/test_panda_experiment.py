@@ -109,3 +109,20 @@ def test_wilson_interval_and_bad_sampler():
     assert abs((lo + hi) / 2 - 0.5) < 1e-9 and 0.29 < lo < 0.30
     with pytest.raises(ts.InvalidArgumentError, match="unknown sampler"):
         panda.PandaConfig(samplers=("nope",)).validate()
+
+
+def test_report_only_never_trains(experiment, tmp_path, capsys):
+    root, argv = experiment
+    assert _experiment([*argv, "--report-only"]) == 0
+    missing = [*argv, "--report-only", "--samplers", "uniform"]
+    assert _run_expect_error(missing, "no finished run")
+    assert not list((root / "cache" / "runs").glob("uniform_*"))
+
+
+def _run_expect_error(argv, match):
+    with pytest.raises(ts.InvalidArgumentError, match=match):
+        parser = argparse.ArgumentParser()
+        panda.add_parser(parser.add_subparsers())
+        args = parser.parse_args(["panda", *argv])
+        args.func(args)
+    return True

@@ -385,6 +385,7 @@ def ensure_demos(
     first_seed: int = 0,
     pool: Optional[_Pool] = None,
     progress: bool = True,
+    record: bool = True,
 ) -> List[str]:
     """The first ``counts[task]`` demo files of each task in ``demo_dir``, recording missing ones.
 
@@ -401,6 +402,9 @@ def ensure_demos(
         if len(have) < n:
             start = have[-1][0] + 1 if have else first_seed
             jobs.append((task, n - len(have), start, str(demo_dir)))
+    if jobs and not record:
+        missing = ", ".join(f"{j[1]} {j[0]}" for j in jobs)
+        raise InvalidArgumentError(f"{demo_dir} lacks demos ({missing} missing)")
     if jobs:
         # Long tasks first so two workers finish together.
         jobs.sort(key=lambda j: -j[1])
@@ -443,8 +447,12 @@ def run_panda_experiment(
     workers: int = 2,
     progress: bool = True,
     log: Optional[Callable[[str], None]] = None,
+    report_only: bool = False,
 ) -> Dict[str, Any]:
     """Record (or reuse) demos, ingest, train and evaluate every (sampler, seed) of ``config``.
+
+    ``report_only``: use finished runs only (no recording, training or evaluation); raises
+    InvalidArgumentError naming the runs that are not in the cache.
 
     Returns ``{"config", "store", "data": {task: {"demos", "frames"}}, "runs": [run records],
     "cached": number of runs reused, "seconds"}``.
@@ -466,7 +474,9 @@ def run_panda_experiment(
             min(n, len(_existing_demos(cache / "demos", t, config.demo_seed)))
             for t, n in counts.items()
         )
-        files = ensure_demos(cache / "demos", counts, config.demo_seed, pool, progress)
+        files = ensure_demos(
+            cache / "demos", counts, config.demo_seed, pool, progress, record=not report_only
+        )
         recorded = len(files) - have
         store_path = ensure_store(files, cache / "stores", progress)
         store = Store.open(store_path)
@@ -520,6 +530,9 @@ def run_panda_experiment(
                 else:
                     jobs.append((spec,))
         cached = len(records)
+        if jobs and report_only:
+            names = ", ".join(f"{j[0]['sampler']}/seed {j[0]['seed']}" for j in jobs)
+            raise InvalidArgumentError(f"--report-only: no finished run in {run_dir} for {names}")
         if cached:
             log(f"reusing {cached} finished run(s) from {run_dir}")
         if jobs:
@@ -854,6 +867,12 @@ def _with_seed_spread(table: str, summary: Mapping[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _seed_range(values: Sequence[float]) -> str:
+    if len(values) < 2:
+        return ""
+    return f" (seeds {100 * min(values):.0f}-{100 * max(values):.0f})"
+
+
 def _observations(summary: Mapping[str, Any]) -> List[str]:
     """Generated, not hand-written: rankings and which differences the intervals resolve."""
     out: List[str] = []
@@ -865,18 +884,31 @@ def _observations(summary: Mapping[str, Any]) -> List[str]:
         best = ranked[0]
         b = cells[best]
         overlapping = [s for s in ranked[1:] if cells[s][3] >= b[2]]
-        text = ", ".join(f"`{s}` {100 * cells[s][0] / cells[s][1]:.0f}%" for s in ranked)
-        label = "overall mean" if g == "all" else f"{g}-resource mean"
-        out.append(
-            f"- {label}, best to worst: {text}. The best (`{best}`) is "
-            + (
-                "not separated from "
-                + ", ".join(f"`{s}`" for s in overlapping)
-                + " by the 95% intervals."
-                if overlapping
-                else "ahead of every other sampler beyond the 95% intervals."
-            )
+        seeds = {s: summary[s]["seed_means"][g] for s in ranked}
+
+        text = ", ".join(
+            f"`{s}` {100 * cells[s][0] / cells[s][1]:.0f}%{_seed_range(seeds[s])}" for s in ranked
         )
+        label = "overall mean" if g == "all" else f"{g}-resource mean"
+        line = f"- {label}, best to worst: {text}. The best (`{best}`) is " + (
+            "not separated from " + ", ".join(f"`{s}`" for s in overlapping)
+            + " by the 95% rollout intervals"
+            if overlapping
+            else "ahead of every other sampler beyond the 95% rollout intervals"
+        )  # fmt: skip
+        if len(seeds[best]) > 1:
+            # The intervals ignore training-seed variation; say whether the seeds agree too.
+            beaten = [s for s in ranked[1:] if min(seeds[best]) > max(seeds[s])]
+            line += (
+                "; every training seed of it beats every seed of the others."
+                if len(beaten) == len(ranked) - 1
+                else "; but its worst training seed does not beat the best seed of "
+                + ", ".join(f"`{s}`" for s in ranked[1:] if s not in beaten)
+                + "."
+            )
+        else:
+            line += "."
+        out.append(line)
     if "random" in summary and "cosine_warm" in summary:
         r, c = summary["random"], summary["cosine_warm"]
         for g in ("low", "high"):
@@ -1030,6 +1062,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     add_config_args(p, PandaConfig())
     p.add_argument("--out", default="docs/results", help="folder of panda.md and panda.png")
     p.add_argument("--page-name", default="panda", help="page file name (default panda: .md/.png)")
+    p.add_argument(
+        "--report-only",
+        action="store_true",
+        help="rewrite the page from finished runs in --cache-dir; never record or train",
+    )
     p.add_argument("--cache-dir", default="runs/panda", help="demos, stores, finished runs")
     p.set_defaults(func=_run_cli)
 
@@ -1038,7 +1075,11 @@ def _run_cli(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     config = config_from_args(args)
     results = run_panda_experiment(
-        config, args.cache_dir, workers=args.workers, progress=not args.quiet
+        config,
+        args.cache_dir,
+        workers=args.workers,
+        progress=not args.quiet,
+        report_only=args.report_only,
     )
     extra = [] if args.out == "docs/results" else ["--out", args.out]
     if args.cache_dir != "runs/panda":
