@@ -870,7 +870,8 @@ def _with_seed_spread(table: str, summary: Mapping[str, Any]) -> str:
 def _seed_range(values: Sequence[float]) -> str:
     if len(values) < 2:
         return ""
-    return f" (seeds {100 * min(values):.0f}-{100 * max(values):.0f})"
+    lo, hi = f"{100 * min(values):.0f}", f"{100 * max(values):.0f}"
+    return f" (seeds {lo})" if lo == hi else f" (seeds {lo}-{hi})"
 
 
 def _observations(summary: Mapping[str, Any]) -> List[str]:
@@ -902,7 +903,8 @@ def _observations(summary: Mapping[str, Any]) -> List[str]:
             line += (
                 "; every training seed of it beats every seed of the others."
                 if len(beaten) == len(ranked) - 1
-                else "; but its worst training seed does not beat the best seed of "
+                else ("; but" if not overlapping else "; and")
+                + " its worst training seed does not beat the best seed of "
                 + ", ".join(f"`{s}`" for s in ranked[1:] if s not in beaten)
                 + "."
             )
