@@ -82,6 +82,7 @@ from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Seque
 import numpy as np
 
 from tempsample_rs.errors import IngestError, SchemaError
+from tempsample_rs.store import DTYPES
 
 __all__ = [
     "BUILTIN_MAPPINGS",
@@ -96,20 +97,6 @@ __all__ = [
 
 PathLike = Union[str, "os.PathLike[str]"]
 
-_DTYPES = (
-    "float16",
-    "float32",
-    "float64",
-    "int8",
-    "int16",
-    "int32",
-    "int64",
-    "uint8",
-    "uint16",
-    "uint32",
-    "uint64",
-    "bool",
-)
 _STAMPS = ("log_time", "publish_time", "header")
 
 #: Mappings selectable by name with ``--config NAME``.
@@ -271,8 +258,8 @@ def _parse_mapping(raw: Any, origin: str) -> _Mapping:
         if bad:
             raise MappingConfigError(f"{where}: unknown key(s) {bad}; allowed {sorted(allowed)}")
         dtype = spec.get("dtype", "float32")
-        if dtype not in _DTYPES:
-            raise MappingConfigError(f"{where}: dtype {dtype!r} is not one of {list(_DTYPES)}")
+        if dtype not in DTYPES:
+            raise MappingConfigError(f"{where}: dtype {dtype!r} is not one of {list(DTYPES)}")
         shape = spec.get("shape")
         if shape is not None:
             if not isinstance(shape, list) or not all(
