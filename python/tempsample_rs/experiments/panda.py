@@ -901,7 +901,8 @@ def _observations(summary: Mapping[str, Any]) -> List[str]:
             # The intervals ignore training-seed variation; say whether the seeds agree too.
             beaten = [s for s in ranked[1:] if min(seeds[best]) > max(seeds[s])]
             line += (
-                "; every training seed of it beats every seed of the others."
+                ("; and" if not overlapping else "; but")
+                + " every training seed of it beats every seed of the others."
                 if len(beaten) == len(ranked) - 1
                 else ("; but" if not overlapping else "; and")
                 + " its worst training seed does not beat the best seed of "
