@@ -36,6 +36,7 @@ from tempsample_rs.errors import InvalidArgumentError
 __all__ = [
     "SAMPLERS",
     "MAIN_SAMPLERS",
+    "ABLATION_SAMPLERS",
     "RELATIVE_FEATURES",
     "PandaConfig",
     "build_mixture",
@@ -57,8 +58,28 @@ SAMPLERS: Dict[str, str] = {
     "unimax": "UniMax: uniform budget, at most N epochs per task, rest to the large tasks",
     "cosine_warm": "cosine warming tau 1 -> 5 (the paper's schedule)",
     "cosine_decay": "cosine decay tau 5 -> 1",
+    "linear_warm": "linear warming tau 1 -> 5",
+    "linear_decay": "linear decay tau 5 -> 1",
+    "exp_warm": "exponential warming tau 1 -> 5",
+    "exp_decay": "exponential decay tau 5 -> 1",
 }
-MAIN_SAMPLERS: Tuple[str, ...] = tuple(SAMPLERS)
+#: The main comparison; the other schedules are the ablation (the paper's schedule table).
+MAIN_SAMPLERS: Tuple[str, ...] = (
+    "random",
+    "tau5",
+    "uniform",
+    "unimax",
+    "cosine_warm",
+    "cosine_decay",
+)
+ABLATION_SAMPLERS: Tuple[str, ...] = (
+    "cosine_warm",
+    "cosine_decay",
+    "linear_warm",
+    "linear_decay",
+    "exp_warm",
+    "exp_decay",
+)
 #: (a, b) pairs of OBS_LAYOUT fields whose difference a - b is an extra policy input.
 RELATIVE_FEATURES: Tuple[Tuple[str, str], ...] = (
     ("cube_pos", "tcp_pos"),
@@ -189,6 +210,14 @@ def build_mixture(name: str, sizes: Sequence[int], budget: int, unimax_epochs: f
         return TaskMixture.temperature(sizes, "cosine:1:5")
     if name == "cosine_decay":
         return TaskMixture.temperature(sizes, "cosine:5:1")
+    schedules = {
+        "linear_warm": "linear:1:5",
+        "linear_decay": "linear:5:1",
+        "exp_warm": "exponential:1:5",
+        "exp_decay": "exponential:5:1",
+    }
+    if name in schedules:
+        return TaskMixture.temperature(sizes, schedules[name])
     raise InvalidArgumentError(f"unknown sampler {name!r}; expected one of {', '.join(SAMPLERS)}")
 
 
