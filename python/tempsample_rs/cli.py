@@ -8,9 +8,10 @@ subcommand so ``tempsample --help`` stays fast.
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 from typing import List, Optional
+
+from tempsample_rs.commands import optional_modules
 
 # Order shown in --help.
 COMMANDS = ["demo", "plan", "inspect", "verify", "bench", "ingest", "sim", "experiment", "remix"]
@@ -22,13 +23,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Temperature-scheduled multi-task sampling for robot-learning datasets.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMANDS:
-        try:
-            module = importlib.import_module(f"tempsample_rs.commands.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"tempsample_rs.commands.{name}":
-                continue  # subcommand not built yet
-            raise
+    for module in optional_modules("tempsample_rs.commands", COMMANDS):
         module.add_parser(sub)
     return parser
 

@@ -10,13 +10,13 @@ plugs in this way).
 from __future__ import annotations
 
 import argparse
-import importlib
-import importlib.util
 import os
 import shlex
 import sys
 import time
 from typing import Any, List
+
+from tempsample_rs.commands import optional_modules
 
 __all__ = ["add_parser", "run", "add_parity_config_args", "config_from_args"]
 
@@ -98,11 +98,7 @@ def add_parser(subparsers: Any) -> None:
     )
     sub = p.add_subparsers(dest="experiment", metavar="EXPERIMENT")
     _add_parity(sub)
-    for name in _PLUGGABLE:
-        # find_spec first: a missing experiment is normal, an import error inside one is not.
-        if importlib.util.find_spec(f"tempsample_rs.experiments.{name}") is None:
-            continue
-        module = importlib.import_module(f"tempsample_rs.experiments.{name}")
+    for module in optional_modules("tempsample_rs.experiments", _PLUGGABLE):
         if hasattr(module, "add_parser"):
             module.add_parser(sub)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])

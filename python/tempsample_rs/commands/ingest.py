@@ -7,7 +7,8 @@ formats whose module (or its optional dependency) is missing are left out of ``-
 from __future__ import annotations
 
 import argparse
-import importlib
+
+from tempsample_rs.commands import optional_modules
 
 FORMATS = ["mcap", "lerobot", "rlds"]
 
@@ -19,12 +20,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         description="Convert robot logs and datasets into a tempsample store.",
     )
     formats = p.add_subparsers(dest="format", metavar="FORMAT")
-    for name in FORMATS:
-        try:
-            module = importlib.import_module(f"tempsample_rs.ingest.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"tempsample_rs.ingest.{name}":
-                continue
-            raise
+    for module in optional_modules("tempsample_rs.ingest", FORMATS):
         module.add_parser(formats)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])

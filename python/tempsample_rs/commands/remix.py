@@ -10,12 +10,12 @@ called with this command's sub-subparsers (the Panda experiment plugs in this wa
 from __future__ import annotations
 
 import argparse
-import importlib
-import importlib.util
 import sys
 import time
 from dataclasses import asdict
 from typing import Any
+
+from tempsample_rs.commands import optional_modules
 
 __all__ = ["add_parser", "run_parity"]
 
@@ -41,10 +41,7 @@ def add_parser(subparsers: Any) -> None:
     q.add_argument("--seed", type=int, default=0, help="problem, init and sample-stream seed")
     add_parity_config_args(q)
     q.set_defaults(func=run_parity)
-    for name in _PLUGGABLE:
-        if importlib.util.find_spec(f"tempsample_rs.experiments.{name}") is None:
-            continue
-        module = importlib.import_module(f"tempsample_rs.experiments.{name}")
+    for module in optional_modules("tempsample_rs.experiments", _PLUGGABLE):
         if hasattr(module, "add_remix_parser"):
             module.add_remix_parser(sub)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])

@@ -237,33 +237,21 @@ class ParityProblem:
 
 # Sampler name -> (label, factory(sizes) -> TaskMixture). ReMix is special-cased (learned weights).
 _Factory = Callable[[np.ndarray], Any]
+
+
+def _schedule(spec: str) -> _Factory:
+    return lambda s: ts.TaskMixture.temperature(s, spec)
+
+
 SAMPLERS: Dict[str, Tuple[str, Optional[_Factory]]] = {
     "random": ("random (tau = 1)", lambda s: ts.TaskMixture.proportional(s)),
-    "fixed5": ("fixed tau = 5", lambda s: ts.TaskMixture.temperature(s, 5.0)),
-    "cosine_warm": (
-        "cosine 1 -> 5",
-        lambda s: ts.TaskMixture.temperature(s, ts.Schedule.cosine(1, 5)),
-    ),
-    "cosine_decay": (
-        "cosine 5 -> 1",
-        lambda s: ts.TaskMixture.temperature(s, ts.Schedule.cosine(5, 1)),
-    ),
-    "linear_warm": (
-        "linear 1 -> 5",
-        lambda s: ts.TaskMixture.temperature(s, ts.Schedule.linear(1, 5)),
-    ),
-    "linear_decay": (
-        "linear 5 -> 1",
-        lambda s: ts.TaskMixture.temperature(s, ts.Schedule.linear(5, 1)),
-    ),
-    "exp_warm": (
-        "exponential 1 -> 5",
-        lambda s: ts.TaskMixture.temperature(s, ts.Schedule.exponential(1, 5)),
-    ),
-    "exp_decay": (
-        "exponential 5 -> 1",
-        lambda s: ts.TaskMixture.temperature(s, ts.Schedule.exponential(5, 1)),
-    ),
+    "fixed5": ("fixed tau = 5", _schedule("constant:5")),
+    "cosine_warm": ("cosine 1 -> 5", _schedule("cosine:1:5")),
+    "cosine_decay": ("cosine 5 -> 1", _schedule("cosine:5:1")),
+    "linear_warm": ("linear 1 -> 5", _schedule("linear:1:5")),
+    "linear_decay": ("linear 5 -> 1", _schedule("linear:5:1")),
+    "exp_warm": ("exponential 1 -> 5", _schedule("exponential:1:5")),
+    "exp_decay": ("exponential 5 -> 1", _schedule("exponential:5:1")),
     "uniform": ("uniform", lambda s: ts.TaskMixture.uniform(s)),
     "remix": ("ReMix", None),
 }
