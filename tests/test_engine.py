@@ -183,6 +183,50 @@ def test_stream_is_a_pure_function_of_position():
     assert not np.array_equal(other.sample(0, 100)["index"], whole["index"][:100])
 
 
+@pytest.mark.parametrize("replacement", [True, False])
+def test_sample_into_out_arrays(replacement):
+    lengths, tasks = table()
+    m = ts.TaskMixture.temperature(SIZES, ts.Schedule.cosine(1, 5))
+    s = ts.IndexSampler(lengths, tasks, m, 300_000, seed=3, replacement=replacement)
+    # Large enough to take the parallel path; the sentinel proves every element is written.
+    n = 200_000
+    keys = ("task_index", "episode_index", "frame_index", "index")
+    out = {k: np.full(n, -7, np.int64) for k in keys}
+    got = s.sample(50_000, n, out=out)
+    assert got is out
+    fresh = s.sample(50_000, n)
+    for k, v in fresh.items():
+        np.testing.assert_array_equal(out[k], v, err_msg=k)
+
+
+def test_sample_out_errors_name_the_field():
+    lengths, tasks = table()
+    s = ts.IndexSampler(lengths, tasks, ts.TaskMixture.uniform(SIZES), 100)
+    keys = ("task_index", "episode_index", "frame_index", "index")
+
+    def good(n=10):
+        return {k: np.zeros(n, np.int64) for k in keys}
+
+    cases = [
+        ({k: v for k, v in good().items() if k != "frame_index"}, "no 'frame_index'"),
+        ({**good(), "index": np.zeros(10, np.int32)}, r"out\['index'\] must be a 1-D int64.*int32"),
+        (
+            {**good(), "task_index": np.zeros((10, 1), np.int64)},
+            r"out\['task_index'\] must be a 1-D int64 .* got a 2-D",
+        ),
+        (
+            {**good(), "episode_index": np.zeros(11, np.int64)},
+            r"out\['episode_index'\] has 11 elements, but count = 10",
+        ),
+        ({**good(), "index": np.zeros(20, np.int64)[::2]}, r"out\['index'\] is not a contiguous"),
+    ]
+    shared = np.zeros(10, np.int64)
+    cases.append(({**good(), "index": shared, "frame_index": shared}, "shares memory"))
+    for out, message in cases:
+        with pytest.raises(errors.InvalidArgumentError, match=message):
+            s.sample(0, 10, out=out)
+
+
 def test_value_stability():
     """Pinned: a change here changes every user's data order. Bump the format, don't edit."""
     lengths, tasks = table()

@@ -7,7 +7,8 @@ Baselines: numpy ``Generator.choice(p=...)`` over per-frame weights, ``torch.mul
 ``WeightedRandomSampler`` over per-frame weights (they refuse more than 2^24 categories), and a
 vectorised numpy two-level draw (task by ``choice``, then a uniform frame of that task).
 Ours: task-level draws, full (task, episode, frame) draws with and without replacement, on 1
-thread and on all threads. Memory is the sampler's index size per episode.
+thread and on all threads, into fresh arrays (as the baselines return) and into reused ``out=``
+arrays. Memory is the sampler's index size per episode.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import numpy as np
 import tempsample_rs as ts
 
 NUM_TASKS = 10
+OUTPUTS = ("task_index", "episode_index", "frame_index", "index")
 
 
 def best_of(fn, repeats=3):
@@ -113,6 +115,7 @@ def run(args) -> int:
         row["numpy_two_level"] = best_of(two_level) / draws
         sampler_r = ts.IndexSampler(lengths, tasks, mix, 10**9, seed=1, replacement=True)
         sampler_w = ts.IndexSampler(lengths, tasks, mix, 10**9, seed=1, replacement=False)
+        out = {k: np.empty(draws, np.int64) for k in OUTPUTS}
         for n_threads, suffix in [(1, "1t"), (threads, f"{threads}t")]:
             set_threads(n_threads)
             row[f"ours_task_{suffix}"] = best_of(lambda: sampler_r.sample_tasks(0, draws)) / draws
@@ -120,6 +123,13 @@ def run(args) -> int:
             row[f"ours_full_norepl_{suffix}"] = (
                 best_of(lambda: sampler_w.sample(10**6, draws)) / draws
             )
+        # Into reused buffers (out=): no allocation or page faults inside the timing, as in a
+        # training loop that samples the same batch shape every step.
+        set_threads(1)
+        row["ours_full_repl_out_1t"] = best_of(lambda: sampler_r.sample(0, draws, out=out)) / draws
+        row["ours_full_norepl_out_1t"] = (
+            best_of(lambda: sampler_w.sample(10**6, draws, out=out)) / draws
+        )
         row["bytes_per_episode"] = sampler_w.memory_bytes / episodes
         rows.append(row)
         report(row)
@@ -153,6 +163,8 @@ def print_table(rows, threads):
         "ours_task_1t",
         "ours_full_repl_1t",
         "ours_full_norepl_1t",
+        "ours_full_repl_out_1t",
+        "ours_full_norepl_out_1t",
         f"ours_full_repl_{threads}t",
         f"ours_full_norepl_{threads}t",
     ]

@@ -5,6 +5,7 @@
 //! entries. At most 28 bytes per episode in all, independent of the number of frames.
 
 use crate::error::{Result, SampleError};
+use crate::huge_pages::HugeBuf;
 
 /// One episode as seen from its task: where it starts within the task and globally.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -28,11 +29,11 @@ pub struct EpisodeTable {
     /// Range of task t in `entries`.
     task_offsets: Vec<usize>,
     /// Episodes grouped by task, in episode order within a task.
-    entries: Vec<Entry>,
+    entries: HugeBuf<Entry>,
     guide_offsets: Vec<usize>,
     guide_shift: Vec<u32>,
     /// Per task and bucket of 2^shift frames: the entry holding the bucket's first frame.
-    guide: Vec<u32>,
+    guide: HugeBuf<u32>,
 }
 
 impl EpisodeTable {
@@ -143,16 +144,16 @@ impl EpisodeTable {
         guide_offsets.push(guide.len());
 
         Ok(Self {
+            entries: HugeBuf::from_slice(&entries),
+            guide: HugeBuf::from_slice(&guide),
             num_episodes: lengths.len(),
             num_frames: total,
             num_tasks,
             task_frames,
             task_episode_counts,
             task_offsets,
-            entries,
             guide_offsets,
             guide_shift,
-            guide,
         })
     }
 
@@ -179,7 +180,7 @@ impl EpisodeTable {
     /// Episode lengths in episode order (rebuilt: the table is stored grouped by task).
     pub fn episode_lengths(&self) -> Vec<i64> {
         let mut out = vec![0i64; self.num_episodes];
-        for e in &self.entries {
+        for e in self.entries.iter() {
             out[e.episode as usize] = e.length as i64;
         }
         out
@@ -207,30 +208,40 @@ impl EpisodeTable {
         self.guide[slot..].as_ptr()
     }
 
-    /// Frame `k` (< task_frames[task]) of `task`, given its guide slot -> the entry and the frame
-    /// within the episode.
+    /// The entries (`lo..=hi`, indices into the whole table) that may hold a frame of `slot`.
     #[inline(always)]
-    pub fn locate_from(&self, task: usize, k: u64, slot: usize) -> (&Entry, u64) {
+    pub fn window(&self, task: usize, slot: usize) -> (usize, usize) {
         let base = self.task_offsets[task];
-        let lo = self.guide[slot] as usize;
-        let hi = self.guide[slot + 1] as usize;
-        let window = &self.entries[base + lo..=base + hi];
+        (
+            base + self.guide[slot] as usize,
+            base + self.guide[slot + 1] as usize,
+        )
+    }
+
+    /// First and last byte of entries `lo..=hi` (prefetch targets: a window may straddle lines).
+    #[inline(always)]
+    pub fn window_ptrs(&self, lo: usize, hi: usize) -> (*const u8, *const u8) {
+        let first = self.entries[lo..].as_ptr() as *const u8;
+        let last = self.entries[hi..].as_ptr() as *const u8;
+        (first, last.wrapping_add(std::mem::size_of::<Entry>() - 1))
+    }
+
+    /// Frame `k` of a task whose lookup window is `lo..=hi` -> the entry and the frame within
+    /// the episode.
+    #[inline(always)]
+    pub fn locate_in(&self, lo: usize, hi: usize, k: u64) -> (&Entry, u64) {
+        let window = &self.entries[lo..=hi];
         // Last entry in the window whose first frame is <= k.
         let j = window.partition_point(|e| e.task_offset <= k) - 1;
         let entry = &window[j];
         (entry, k - entry.task_offset)
     }
 
-    #[inline(always)]
-    pub fn entry_ptr(&self, task: usize, slot: usize) -> *const Entry {
-        let lo = self.guide[slot] as usize;
-        self.entries[self.task_offsets[task] + lo..].as_ptr()
-    }
-
     /// Frame `k` (< task_frames[task]) of `task` -> (episode, frame within the episode).
     #[inline]
     pub fn locate(&self, task: usize, k: u64) -> (u32, u64) {
-        let (entry, frame) = self.locate_from(task, k, self.guide_slot(task, k));
+        let (lo, hi) = self.window(task, self.guide_slot(task, k));
+        let (entry, frame) = self.locate_in(lo, hi, k);
         (entry.episode, frame)
     }
 

@@ -1,6 +1,6 @@
 //! tempsample-core: the pure-Rust engine behind tempsample_rs (no Python dependency).
 //!
-//! - [`rng`]: a counter-based RNG (Philox4x32-10): every random value is a pure function of
+//! - [`rng`]: a counter-based RNG (keyed SplitMix64): every random value is a pure function of
 //!   (seed, purpose, counter), so sample streams can be resumed and split without state.
 //! - [`alias`]: Vose alias tables for O(1) draws from a discrete distribution.
 //! - [`schedule`] and [`mixture`]: the temperature policy p_i ∝ (w_i n_i)^(1/tau(t)) and friends.
@@ -11,6 +11,8 @@
 pub mod alias;
 pub mod episodes;
 pub mod error;
+mod huge_pages;
+mod lookup;
 pub mod mixture;
 pub mod parallel;
 pub mod partition;

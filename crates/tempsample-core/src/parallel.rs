@@ -138,4 +138,18 @@ impl<'a, T> SharedSlice<'a, T> {
         // SAFETY: in bounds (checked above); exclusive per the caller's contract.
         unsafe { self.ptr.add(index).write(value) }
     }
+
+    /// Reads the value at `index`.
+    ///
+    /// # Safety
+    /// No other thread may write `index` while this `SharedSlice` is alive.
+    #[inline(always)]
+    pub unsafe fn read(&self, index: usize) -> T
+    where
+        T: Copy,
+    {
+        assert!(index < self.len);
+        // SAFETY: in bounds (checked above); no concurrent writer per the caller's contract.
+        unsafe { self.ptr.add(index).read() }
+    }
 }

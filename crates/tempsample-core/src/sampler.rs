@@ -1,7 +1,7 @@
 //! The global index stream: sample g -> (task, episode, frame, global frame id).
 //!
-//! The task of sample g is drawn from the alias table of g's schedule segment with the first 64
-//! bits of Philox(seed, g). With replacement the frame comes from the other 64 bits, so any g is
+//! The task of sample g is drawn from the alias table of g's schedule segment with the task
+//! stream's value at g. With replacement the frame comes from the frame stream at g, so any g is
 //! computed on its own. Without replacement, the c-th draw of task t is position c mod n_t of a
 //! keyed permutation of the task's n_t frames, a fresh permutation per task epoch (c div n_t);
 //! the per-task counts c at position g are "cursors", recomputed by replaying task draws (cheap,
@@ -10,6 +10,7 @@
 use crate::alias::AliasTable;
 use crate::episodes::EpisodeTable;
 use crate::error::{Result, SampleError};
+use crate::lookup::{LookupPipeline, Outputs};
 use crate::mixture::{Mixture, MixtureKind};
 use crate::parallel::{for_each_range, SharedSlice};
 use crate::permutation::FeistelPermutation;
@@ -351,15 +352,14 @@ impl IndexSampler {
             let tables = self.tables_for_range(start, end)?;
             let task_frames = self.table.task_frames();
             for_each_range(count, PARALLEL_THRESHOLD, |range| {
-                let mut block = Block::default();
+                let mut lookups = LookupPipeline::new(&self.table, &outs);
                 self.walk_segments(start, range, &tables, |i, g, table| {
                     let task = self.draw_task(table, g);
-                    block.push(i, task, below(self.frame_bits(g), task_frames[task]));
-                    if block.full() {
-                        self.resolve(&mut block, &outs);
-                    }
+                    // SAFETY: row i is in bounds and belongs to this range only.
+                    unsafe { lookups.push(i, task, below(self.frame_bits(g), task_frames[task])) };
                 });
-                self.resolve(&mut block, &outs);
+                // SAFETY: as above.
+                unsafe { lookups.finish() };
             });
             return Ok(());
         }
@@ -376,8 +376,9 @@ impl IndexSampler {
             .collect();
         let mut slot_of = vec![u32::MAX; tasks];
         let mut perms: Vec<FeistelPermutation> = Vec::new();
-        let mut draws: Vec<(u32, u32, u64)> = Vec::with_capacity(count);
         let mut end_cursors = cursors.clone();
+        // The pass parks (task, permutation slot, position) in the task, episode and frame
+        // columns of row i; the parallel pass reads them back before it writes the row.
         self.for_segments(start, end, |lo, hi, table| {
             for g in lo..hi {
                 let t = self.draw_task(table, g);
@@ -386,7 +387,13 @@ impl IndexSampler {
                     perms.push(FeistelPermutation::new(task_frames[t], key));
                     slot_of[t] = (perms.len() - 1) as u32;
                 }
-                draws.push((t as u32, slot_of[t], pos[t]));
+                let i = (g - start) as usize;
+                // SAFETY: single-threaded here; i < count.
+                unsafe {
+                    outs.task.write(i, t as i64);
+                    outs.episode.write(i, slot_of[t] as i64);
+                    outs.frame.write(i, pos[t] as i64);
+                }
                 end_cursors[t] += 1;
                 pos[t] += 1;
                 if pos[t] == task_frames[t] {
@@ -398,46 +405,20 @@ impl IndexSampler {
         })?;
         self.remember(end, &end_cursors);
         for_each_range(count, PARALLEL_THRESHOLD, |range| {
-            let mut block = Block::default();
+            let mut lookups = LookupPipeline::new(&self.table, &outs);
             for i in range {
-                let (task, slot, p) = draws[i];
-                block.push(i, task as usize, perms[slot as usize].apply(p));
-                if block.full() {
-                    self.resolve(&mut block, &outs);
+                // SAFETY: row i is in bounds and belongs to this range only.
+                unsafe {
+                    let task = outs.task.read(i) as usize;
+                    let slot = outs.episode.read(i) as usize;
+                    let p = outs.frame.read(i) as u64;
+                    lookups.push(i, task, perms[slot].apply(p));
                 }
             }
-            self.resolve(&mut block, &outs);
+            // SAFETY: as above.
+            unsafe { lookups.finish() };
         });
         Ok(())
-    }
-
-    /// Maps a block of (task, frame-of-task) to outputs. Three passes over the block so the
-    /// cache misses of different samples overlap: prefetch guide slots, then entries, then read.
-    #[inline(always)]
-    #[allow(clippy::needless_range_loop)] // four parallel arrays indexed by j
-    fn resolve(&self, block: &mut Block, outs: &Outputs<'_>) {
-        let n = block.len;
-        let mut slots = [0usize; BLOCK];
-        for j in 0..n {
-            slots[j] = self.table.guide_slot(block.task[j] as usize, block.k[j]);
-            prefetch(self.table.guide_ptr(slots[j]));
-        }
-        for j in 0..n {
-            prefetch(self.table.entry_ptr(block.task[j] as usize, slots[j]));
-        }
-        for j in 0..n {
-            let task = block.task[j] as usize;
-            let (entry, frame) = self.table.locate_from(task, block.k[j], slots[j]);
-            let i = block.out[j];
-            // SAFETY: output position i is owned by exactly one range of the caller.
-            unsafe {
-                outs.task.write(i, task as i64);
-                outs.episode.write(i, entry.episode as i64);
-                outs.frame.write(i, frame as i64);
-                outs.index.write(i, (entry.global_start + frame) as i64);
-            }
-        }
-        block.len = 0;
     }
 
     /// Index memory in bytes (episode table + cached alias tables).
@@ -451,60 +432,6 @@ impl IndexSampler {
             + cached
             + self.static_table.as_ref().map_or(0, |t| t.memory_bytes())
     }
-}
-
-const BLOCK: usize = 32;
-
-/// Up to BLOCK pending lookups.
-struct Block {
-    len: usize,
-    out: [usize; BLOCK],
-    task: [u32; BLOCK],
-    k: [u64; BLOCK],
-}
-
-impl Default for Block {
-    fn default() -> Self {
-        Self {
-            len: 0,
-            out: [0; BLOCK],
-            task: [0; BLOCK],
-            k: [0; BLOCK],
-        }
-    }
-}
-
-impl Block {
-    #[inline(always)]
-    fn push(&mut self, out: usize, task: usize, k: u64) {
-        self.out[self.len] = out;
-        self.task[self.len] = task as u32;
-        self.k[self.len] = k;
-        self.len += 1;
-    }
-
-    #[inline(always)]
-    fn full(&self) -> bool {
-        self.len == BLOCK
-    }
-}
-
-struct Outputs<'a> {
-    task: SharedSlice<'a, i64>,
-    episode: SharedSlice<'a, i64>,
-    frame: SharedSlice<'a, i64>,
-    index: SharedSlice<'a, i64>,
-}
-
-#[inline(always)]
-fn prefetch<T>(ptr: *const T) {
-    #[cfg(target_arch = "x86_64")]
-    // SAFETY: a prefetch is only a hint; it never faults, whatever the address.
-    unsafe {
-        core::arch::x86_64::_mm_prefetch(ptr as *const i8, core::arch::x86_64::_MM_HINT_T0)
-    };
-    #[cfg(not(target_arch = "x86_64"))]
-    let _ = ptr;
 }
 
 fn checked_end(start: u64, count: usize) -> Result<u64> {

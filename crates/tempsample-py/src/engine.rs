@@ -353,16 +353,51 @@ impl IndexSampler {
 
     /// Samples `start .. start + count` as a dict of int64 arrays:
     /// `task_index, episode_index, frame_index` (within the episode) and `index` (global frame id).
-    fn sample<'py>(&self, py: Python<'py>, start: i64, count: i64) -> PyResult<Bound<'py, PyDict>> {
+    ///
+    /// `out`: a dict with those four keys holding contiguous 1-D int64 arrays of length `count`,
+    /// filled in place and returned (saves allocating, and faulting in, fresh arrays per call).
+    #[pyo3(signature = (start, count, out=None))]
+    fn sample<'py>(
+        &self,
+        py: Python<'py>,
+        start: i64,
+        count: i64,
+        out: Option<Bound<'py, PyDict>>,
+    ) -> PyResult<Bound<'py, PyDict>> {
         let start = non_negative(start, "start")?;
         let count = non_negative(count, "count")? as usize;
-        let arrays: Vec<Bound<'py, PyArray1<i64>>> =
-            (0..4).map(|_| PyArray1::zeros(py, count, false)).collect();
+        let arrays: Vec<Bound<'py, PyArray1<i64>>> = match &out {
+            Some(dict) => OUTPUT_NAMES
+                .iter()
+                .map(|name| output_array(dict, name, count))
+                .collect::<PyResult<_>>()?,
+            // SAFETY: uninitialised int64 arrays; sample_into writes every element or fails,
+            // and on failure the arrays are dropped unseen.
+            None => (0..4)
+                .map(|_| unsafe { PyArray1::new(py, count, false) })
+                .collect(),
+        };
         {
-            let mut views: Vec<_> = arrays.iter().map(|a| a.readwrite()).collect();
-            let mut slices = views
-                .iter_mut()
-                .map(|v| v.as_slice_mut().expect("fresh arrays are contiguous"));
+            // Borrowing the same array twice (one array passed under two keys) fails here.
+            let mut views = Vec::with_capacity(4);
+            for (name, a) in OUTPUT_NAMES.iter().zip(&arrays) {
+                views.push(a.try_readwrite().map_err(|_| {
+                    py_error(
+                        "InvalidArgumentError",
+                        format!("out['{name}'] is borrowed elsewhere or shares memory with another output"),
+                    )
+                })?);
+            }
+            let mut slices = Vec::with_capacity(4);
+            for (name, v) in OUTPUT_NAMES.iter().zip(views.iter_mut()) {
+                slices.push(v.as_slice_mut().map_err(|_| {
+                    py_error(
+                        "InvalidArgumentError",
+                        format!("out['{name}'] is not a contiguous array"),
+                    )
+                })?);
+            }
+            let mut slices = slices.into_iter();
             let (t, e, f, i) = (
                 slices.next().unwrap(),
                 slices.next().unwrap(),
@@ -382,14 +417,14 @@ impl IndexSampler {
             })
             .py()?;
         }
-        let out = PyDict::new(py);
-        for (name, arr) in ["task_index", "episode_index", "frame_index", "index"]
-            .iter()
-            .zip(arrays)
-        {
-            out.set_item(name, arr)?;
+        if let Some(dict) = out {
+            return Ok(dict);
         }
-        Ok(out)
+        let result = PyDict::new(py);
+        for (name, arr) in OUTPUT_NAMES.iter().zip(arrays) {
+            result.set_item(name, arr)?;
+        }
+        Ok(result)
     }
 
     /// Task indices only (int64) of samples `start .. start + count`: the cheap part of `sample`.
@@ -599,4 +634,47 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<IndexSampler>()?;
     m.add_function(wrap_pyfunction!(rank_slice, m)?)?;
     Ok(())
+}
+
+/// Keys of `IndexSampler.sample`'s result.
+const OUTPUT_NAMES: [&str; 4] = ["task_index", "episode_index", "frame_index", "index"];
+
+/// `out[name]` as a 1-D int64 array of `count` elements, or an error naming what is wrong.
+fn output_array<'py>(
+    out: &Bound<'py, PyDict>,
+    name: &str,
+    count: usize,
+) -> PyResult<Bound<'py, PyArray1<i64>>> {
+    let item = out.get_item(name)?.ok_or_else(|| {
+        py_error(
+            "InvalidArgumentError",
+            format!("out has no '{name}' array; it needs task_index, episode_index, frame_index and index"),
+        )
+    })?;
+    let array = item.cast_into::<PyArray1<i64>>().map_err(|e| {
+        let got = e.into_inner();
+        let described = got
+            .getattr("dtype")
+            .and_then(|d| d.str().map(|s| s.to_string()))
+            .map(|d| {
+                let ndim = got
+                    .getattr("ndim")
+                    .map(|n| n.to_string())
+                    .unwrap_or_default();
+                format!("a {ndim}-D {d} array")
+            })
+            .unwrap_or_else(|_| got.get_type().to_string());
+        py_error(
+            "InvalidArgumentError",
+            format!("out['{name}'] must be a 1-D int64 numpy array, got {described}"),
+        )
+    })?;
+    let len = numpy::PyUntypedArrayMethods::len(&array);
+    if len != count {
+        return Err(py_error(
+            "InvalidArgumentError",
+            format!("out['{name}'] has {len} elements, but count = {count}"),
+        ));
+    }
+    Ok(array)
 }
