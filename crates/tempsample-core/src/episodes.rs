@@ -247,8 +247,8 @@ impl EpisodeTable {
 
     /// Bytes held by the index structures.
     pub fn memory_bytes(&self) -> usize {
-        self.entries.len() * std::mem::size_of::<Entry>()
-            + self.guide.len() * 4
+        self.entries.allocated_bytes()
+            + self.guide.allocated_bytes()
             + (self.task_offsets.len() + self.guide_offsets.len()) * 8
             + self.num_tasks * 20
     }

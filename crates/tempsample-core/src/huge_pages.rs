@@ -4,7 +4,7 @@
 //! such read also misses the TLB and pays a page walk (expensive under virtualisation); 2 MiB
 //! pages take most of those away. On Linux with transparent huge pages in "madvise" mode (the
 //! common default) the kernel only uses them where asked, on 2 MiB-aligned ranges touched after
-//! the advice, so tables from 1 MiB up are allocated 2 MiB-aligned, advised, then filled.
+//! the advice, so tables from 8 MiB up are allocated 2 MiB-aligned, advised, then filled.
 //! Elsewhere this is an ordinary allocation.
 
 use std::alloc::{alloc, dealloc, handle_alloc_error, Layout};
@@ -12,8 +12,9 @@ use std::ops::Deref;
 use std::ptr::NonNull;
 
 const HUGE_PAGE: usize = 2 << 20;
-/// Below this a table fits the caches (and a huge page would mostly be padding).
-const MIN_BYTES: usize = 1 << 20;
+/// Below this the second-level TLB (~2048 entries of 4 KiB) already covers the table, and the
+/// rounding up to whole 2 MiB pages would be a large share of it.
+const MIN_BYTES: usize = 8 << 20;
 
 pub struct HugeBuf<T: Copy> {
     ptr: NonNull<T>,
@@ -67,6 +68,13 @@ impl<T: Copy> HugeBuf<T> {
             len: src.len(),
             layout,
         }
+    }
+}
+
+impl<T: Copy> HugeBuf<T> {
+    /// Bytes allocated, padding to whole huge pages included.
+    pub fn allocated_bytes(&self) -> usize {
+        self.layout.size()
     }
 }
 
