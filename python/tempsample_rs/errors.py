@@ -19,6 +19,8 @@ __all__ = [
     "StoreExistsError",
     "StoreFormatError",
     "StoreCorruptError",
+    "ShardNotPresentError",
+    "RemoteStoreError",
     "SchemaError",
     "UnknownFeatureError",
     "GatherIndexError",
@@ -73,6 +75,17 @@ class StoreFormatError(StoreError, ValueError):
 
 class StoreCorruptError(StoreError):
     """File contents disagree with the manifest: truncated, wrong checksum, bad header."""
+
+
+class ShardNotPresentError(StoreNotFoundError):
+    """A lazily opened store (the local cache of a remote store) gathered from a shard whose
+    file is not in the cache. A remote store fetches shards first; seeing this there is a bug."""
+
+
+class RemoteStoreError(StoreError, OSError):
+    """A remote store could not be read: a download failed after its retries, or a file
+    arrived with the wrong size or checksum. The message names the URL, the file and what
+    failed (status, expected vs received size or checksum, attempts made)."""
 
 
 class SchemaError(StoreError, ValueError):

@@ -628,3 +628,75 @@ fn episode_table_outside_shard() {
         "{e}"
     );
 }
+
+#[test]
+fn lazy_open_maps_shards_on_demand() {
+    let dir = TempDir::new("lazy");
+    // 16 bytes per frame, 100-byte target: several shards.
+    let root = write_store(&dir.store(), 100);
+    let eager = Store::open(&root, Advice::Random).unwrap();
+    let n = eager.manifest().shards.len();
+    assert!(n >= 3, "{n} shards");
+    let all: Vec<i64> = (0..eager.num_frames() as i64).collect();
+    let want = gather_state(&eager, &all, Some(&[-1, 0, 2]), 1);
+
+    // Move every shard away: a lazy open still works and knows the episode table.
+    let aside = dir.0.join("aside");
+    fs::rename(root.join("shards"), &aside).unwrap();
+    fs::create_dir(root.join("shards")).unwrap();
+    assert!(Store::open(&root, Advice::Random).is_err());
+    let lazy = Store::open_lazy(&root, Advice::Random).unwrap();
+    assert!(lazy.is_lazy() && !eager.is_lazy());
+    assert_eq!(lazy.num_frames(), eager.num_frames());
+    assert!(lazy.attached_shards().is_empty());
+
+    // A gather touching a missing shard is a typed error and writes nothing.
+    let mut out = vec![7u8; 12];
+    let mut req = [FeatureRequest {
+        feature: 0,
+        deltas: None,
+        out: &mut out,
+        pad: None,
+    }];
+    let e = lazy
+        .gather(&[0], None, &mut req, GatherMeta::default(), Some(1))
+        .unwrap_err();
+    assert!(
+        matches!(e, StoreError::ShardNotPresent { shard: 0, .. }),
+        "{e}"
+    );
+    assert!(req[0].out.iter().all(|&b| b == 7));
+    assert!(lazy.attach_shard(0).is_err());
+
+    // Put the files back one by one: gathers map what they need, then match the eager store.
+    for i in 0..n {
+        let name = format!("shard-{i:06}.safetensors");
+        fs::copy(aside.join(&name), root.join("shards").join(&name)).unwrap();
+    }
+    assert!(lazy.attach_shard(1).unwrap());
+    assert!(!lazy.attach_shard(1).unwrap());
+    assert_eq!(lazy.attached_shards(), vec![1]);
+    for threads in [1, 3] {
+        assert_eq!(gather_state(&lazy, &all, Some(&[-1, 0, 2]), threads), want);
+    }
+    assert_eq!(lazy.attached_shards(), (0..n).collect::<Vec<_>>());
+
+    // Release, delete, and the shard is missing again; an eager store's release is a no-op.
+    assert!(lazy.release_shard(0).unwrap());
+    assert!(!lazy.release_shard(0).unwrap());
+    fs::remove_file(shard0(&root)).unwrap();
+    let e = lazy
+        .gather(&[0], None, &mut req, GatherMeta::default(), Some(1))
+        .unwrap_err();
+    assert!(matches!(e, StoreError::ShardNotPresent { .. }), "{e}");
+    assert!(!eager.release_shard(0).unwrap());
+    assert!(lazy.attach_shard(n).is_err());
+
+    // A shard whose header disagrees with the manifest fails when it is mapped.
+    let mut bad = fs::read(aside.join("shard-000000.safetensors")).unwrap();
+    let pos = bad.windows(4).position(|w| w == b"F32\"").unwrap();
+    bad[pos] = b'I';
+    fs::write(shard0(&root), &bad).unwrap();
+    let e = lazy.attach_shard(0).unwrap_err();
+    assert!(matches!(e, StoreError::BadShardHeader { .. }), "{e}");
+}

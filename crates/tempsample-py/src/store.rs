@@ -20,6 +20,7 @@ use crate::errors::py_error;
 fn to_py(e: StoreError) -> PyErr {
     let class = match &e {
         StoreError::NotFound { .. } => "StoreNotFoundError",
+        StoreError::ShardNotPresent { .. } => "ShardNotPresentError",
         StoreError::Exists { .. } | StoreError::Locked { .. } => "StoreExistsError",
         StoreError::UnsupportedFormat { .. } | StoreError::BadManifest { .. } => "StoreFormatError",
         StoreError::Incomplete { .. }
@@ -182,17 +183,49 @@ fn borrow_mut<'py, T: numpy::Element>(
 #[pymethods]
 impl StoreCore {
     #[staticmethod]
-    #[pyo3(signature = (path, advice = "random"))]
-    fn open(py: Python<'_>, path: PathBuf, advice: &str) -> PyResult<Self> {
+    #[pyo3(signature = (path, advice = "random", lazy = false))]
+    fn open(py: Python<'_>, path: PathBuf, advice: &str, lazy: bool) -> PyResult<Self> {
         let advice = Advice::from_name(advice).ok_or_else(|| {
             arg_error(format!(
                 "advice must be 'random', 'normal' or 'sequential', got {advice:?}"
             ))
         })?;
-        let store = py.detach(|| Store::open(&path, advice)).map_err(to_py)?;
+        let store = py
+            .detach(|| {
+                if lazy {
+                    Store::open_lazy(&path, advice)
+                } else {
+                    Store::open(&path, advice)
+                }
+            })
+            .map_err(to_py)?;
         Ok(StoreCore {
             inner: Arc::new(store),
         })
+    }
+
+    /// Whether shards are mapped on demand (opened with `lazy=True`).
+    #[getter]
+    fn lazy(&self) -> bool {
+        self.inner.is_lazy()
+    }
+
+    /// Lazy stores: maps (and checks) shard `shard` now; True if it was not mapped yet.
+    fn attach_shard(&self, py: Python<'_>, shard: usize) -> PyResult<bool> {
+        let store = &*self.inner;
+        py.detach(|| store.attach_shard(shard)).map_err(to_py)
+    }
+
+    /// Lazy stores: unmaps shard `shard` (running gathers keep their map); True if mapped.
+    fn release_shard(&self, py: Python<'_>, shard: usize) -> PyResult<bool> {
+        let store = &*self.inner;
+        py.detach(|| store.release_shard(shard)).map_err(to_py)
+    }
+
+    /// Shard numbers mapped now (every shard for an eager store).
+    fn attached_shards(&self, py: Python<'_>) -> Vec<usize> {
+        let store = &*self.inner;
+        py.detach(|| store.attached_shards())
     }
 
     #[getter]
@@ -372,6 +405,14 @@ fn verify_store(py: Python<'_>, path: PathBuf) -> Vec<String> {
         .collect()
 }
 
+/// `(xxh3-64, length)` of the file at `path` (seed 0, as the manifest's checksums), read
+/// with the GIL released.
+#[pyfunction]
+fn xxh3_file(py: Python<'_>, path: PathBuf) -> PyResult<(u64, u64)> {
+    py.detach(|| tempsample_core::store::xxh3_file(&path))
+        .map_err(to_py)
+}
+
 /// Threads a gather uses by default (`TEMPSAMPLE_NUM_THREADS`, else the CPU count).
 #[pyfunction]
 fn default_gather_threads() -> usize {
@@ -383,6 +424,7 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<StoreCore>()?;
     m.add_function(wrap_pyfunction!(verify_store, m)?)?;
     m.add_function(wrap_pyfunction!(default_gather_threads, m)?)?;
+    m.add_function(wrap_pyfunction!(xxh3_file, m)?)?;
     m.add("STORE_FORMAT_NAME", tempsample_core::store::FORMAT_NAME)?;
     m.add(
         "STORE_FORMAT_VERSION",

@@ -69,6 +69,10 @@ pub enum StoreError {
     #[error("{path}: {reason}")]
     BadEpisodeTable { path: PathBuf, reason: String },
 
+    /// A lazily opened store (a local cache of a remote store) whose shard file is not there.
+    #[error("{path}: shard {shard} is not present (a lazily opened store maps shards on demand; fetch the file first)")]
+    ShardNotPresent { path: PathBuf, shard: usize },
+
     /// A file whose xxh3-64 checksum differs from the manifest.
     #[error(
         "{path}: xxh3-64 checksum is {actual:016x}, manifest says {expected:016x} (data corrupted)"

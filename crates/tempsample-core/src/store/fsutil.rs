@@ -39,7 +39,7 @@ pub fn fsync_dir(dir: &Path) -> Result<()> {
         .map_err(|e| StoreError::io(dir, "fsync directory", e))
 }
 
-/// xxh3-64 of a whole file, read with plain reads: unlike an mmap, a file that shrinks under
+/// xxh3-64 (seed 0) and length of a whole file, read with plain reads: unlike an mmap, a file that shrinks under
 /// us gives a short read, not a SIGBUS.
 pub fn hash_file(path: &Path) -> Result<(u64, u64)> {
     let mut f = File::open(path).map_err(|e| StoreError::io(path, "open", e))?;

@@ -4,11 +4,39 @@
 //! the output is touched; after that nothing can fail. Each id is then resolved to its
 //! episode and each requested feature is copied, chunk by chunk on the gather pool.
 
+use std::sync::Arc;
+
 use rayon::prelude::*;
 
 use super::error::{Result, StoreError};
-use super::reader::Store;
+use super::reader::{Shard, Store};
 use crate::parallel as pool;
+
+/// Where a gather finds each shard's map: the store's own list (eager), or the maps a lazy
+/// store pinned for this one gather. Generic, so the eager path compiles to what it was.
+trait Shards: Sync {
+    fn shard(&self, shard: u32) -> &Shard;
+}
+
+impl Shards for [Shard] {
+    #[inline]
+    fn shard(&self, shard: u32) -> &Shard {
+        &self[shard as usize]
+    }
+}
+
+/// The maps of the shards one lazy gather touches, held for its duration: a concurrent
+/// `release_shard` cannot unmap them underneath it.
+struct Pinned(Vec<Option<Arc<Shard>>>);
+
+impl Shards for Pinned {
+    #[inline]
+    fn shard(&self, shard: u32) -> &Shard {
+        self.0[shard as usize]
+            .as_deref()
+            .expect("the gather pinned every shard it touches")
+    }
+}
 
 /// Below this many bytes a gather runs on the calling thread: handing work to the pool costs
 /// a few microseconds, more than copying this much.
@@ -75,6 +103,48 @@ impl Store {
         let b = index.len();
         self.check_requests(b, episode_index, requests, &meta)?;
         self.validate(index, episode_index)?;
+        if self.lazy.is_none() {
+            return self.gather_from(
+                &self.shards[..],
+                index,
+                episode_index,
+                requests,
+                meta,
+                threads,
+            );
+        }
+        // Lazy: map (and check) every shard this gather touches before writing anything.
+        let mut pinned: Vec<Option<Arc<Shard>>> = vec![None; self.shards.len()];
+        for (pos, &id) in index.iter().enumerate() {
+            let ep = match episode_index {
+                Some(e) => e[pos] as usize,
+                None => self.episode_of(id as u64),
+            };
+            let shard = self.recs[ep].shard as usize;
+            if pinned[shard].is_none() {
+                pinned[shard] = Some(self.pin_shard(shard)?.0);
+            }
+        }
+        self.gather_from(
+            &Pinned(pinned),
+            index,
+            episode_index,
+            requests,
+            meta,
+            threads,
+        )
+    }
+
+    fn gather_from<S: Shards + ?Sized>(
+        &self,
+        src: &S,
+        index: &[i64],
+        episode_index: Option<&[i64]>,
+        requests: &mut [FeatureRequest<'_>],
+        meta: GatherMeta<'_>,
+        threads: Option<usize>,
+    ) -> Result<()> {
+        let b = index.len();
 
         let total: usize = requests.iter().map(|r| r.out.len()).sum();
         let threads = match threads {
@@ -104,7 +174,7 @@ impl Store {
             None
         };
         let Some(pool) = pool else {
-            self.gather_chunk(index, episode_index, &mut parts, meta);
+            self.gather_chunk(src, index, episode_index, &mut parts, meta);
             return Ok(());
         };
         // Split every output along B into the same chunks; each chunk is one task.
@@ -147,7 +217,7 @@ impl Store {
                 .into_par_iter()
                 .with_max_len(1)
                 .for_each(|(((ids, eps), mut parts), meta)| {
-                    self.gather_chunk(ids, eps, &mut parts, meta);
+                    self.gather_chunk(src, ids, eps, &mut parts, meta);
                 })
         });
         Ok(())
@@ -290,8 +360,9 @@ impl Store {
     /// Resolves and copies one chunk of validated ids, in separate tight passes: a loop that
     /// only looks ids up keeps many of its cache misses in flight at once, which a loop that
     /// also calls memcpy for every id cannot (measured: fusing them was 1.7x slower).
-    fn gather_chunk(
+    fn gather_chunk<S: Shards + ?Sized>(
         &self,
+        src: &S,
         ids: &[i64],
         eps: Option<&[i64]>,
         parts: &mut [Part<'_>],
@@ -315,14 +386,14 @@ impl Store {
                 for (l, dst) in locs.iter().zip(p.out.chunks_exact_mut(row)) {
                     if l.shard != shard {
                         shard = l.shard;
-                        data = self.tensor(shard, p.feature);
+                        data = self.tensor(src.shard(shard), shard, p.feature);
                     }
                     let at = (l.base + l.frame) as usize * row;
                     dst.copy_from_slice(&data[at..at + row]);
                 }
             } else {
                 for (i, l) in locs.iter().enumerate() {
-                    self.copy_window(l, i, p);
+                    self.copy_window(src.shard(l.shard), l, i, p);
                 }
             }
         }
@@ -350,7 +421,7 @@ impl Store {
     /// Copies the window of id number `i` of the chunk, merging runs of consecutive rows into
     /// one `memcpy`.
     #[inline]
-    fn copy_window(&self, l: &Loc, i: usize, p: &mut Part<'_>) {
+    fn copy_window(&self, s: &Shard, l: &Loc, i: usize, p: &mut Part<'_>) {
         let row = p.row;
         let deltas = p.deltas.unwrap_or(&[0]);
         let t = deltas.len();
@@ -369,32 +440,42 @@ impl Store {
             if k == 0 {
                 run_row = got;
             } else if got != run_row + (k - run_start) as u64 {
-                let src = self.row_slice(l.shard, p.feature, l.base + run_row, k - run_start);
+                let src = row_slice(
+                    s,
+                    self.row_bytes[p.feature],
+                    p.feature,
+                    l.base + run_row,
+                    k - run_start,
+                );
                 dst[run_start * row..k * row].copy_from_slice(src);
                 run_start = k;
                 run_row = got;
             }
         }
-        let src = self.row_slice(l.shard, p.feature, l.base + run_row, t - run_start);
+        let src = row_slice(
+            s,
+            self.row_bytes[p.feature],
+            p.feature,
+            l.base + run_row,
+            t - run_start,
+        );
         dst[run_start * row..].copy_from_slice(src);
     }
 
-    /// The bytes of feature `feature` in shard `shard` (all its rows).
+    /// The bytes of feature `feature` in shard `shard` (all its rows); `s` is its map.
     #[inline]
-    fn tensor(&self, shard: u32, feature: usize) -> &[u8] {
-        let s = &self.shards[shard as usize];
+    fn tensor<'a>(&self, s: &'a Shard, shard: u32, feature: usize) -> &'a [u8] {
         let map = s.map.as_ref().expect("open checked every shard");
         let rows = self.shard_frames[shard as usize] as usize;
         let at = s.offsets[feature] as usize;
         &map[at..at + rows * self.row_bytes[feature] as usize]
     }
+}
 
-    #[inline]
-    fn row_slice(&self, shard: u32, feature: usize, row: u64, rows: usize) -> &[u8] {
-        let s = &self.shards[shard as usize];
-        let map = s.map.as_ref().expect("open checked every shard");
-        let rb = self.row_bytes[feature] as usize;
-        let at = s.offsets[feature] as usize + row as usize * rb;
-        &map[at..at + rows * rb]
-    }
+#[inline]
+fn row_slice(s: &Shard, row_bytes: u64, feature: usize, row: u64, rows: usize) -> &[u8] {
+    let map = s.map.as_ref().expect("open checked every shard");
+    let rb = row_bytes as usize;
+    let at = s.offsets[feature] as usize + row as usize * rb;
+    &map[at..at + rows * rb]
 }

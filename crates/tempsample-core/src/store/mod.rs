@@ -18,6 +18,7 @@ mod writer;
 
 pub use dtype::DType;
 pub use error::{Result, StoreError};
+pub use fsutil::hash_file as xxh3_file;
 pub use gather::{FeatureRequest, GatherMeta, PARALLEL_MIN_BYTES};
 pub use manifest::{
     check_relative_path, shard_file_name, EpisodeTableEntry, Feature, Manifest, Schema, ShardEntry,

@@ -3,6 +3,7 @@
 use std::fs::{self, File};
 use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
 
 use memmap2::{Advice as MmapAdvice, Mmap};
 
@@ -57,6 +58,14 @@ pub(crate) struct Shard {
     pub(crate) offsets: Vec<u64>,
 }
 
+/// Shards of a store opened with [`Store::open_lazy`]: each is mapped on first use (or by
+/// [`Store::attach_shard`]) and can be unmapped again ([`Store::release_shard`]).
+pub(crate) struct LazyShards {
+    advice: Advice,
+    canonical_root: PathBuf,
+    slots: Vec<Mutex<Option<Arc<Shard>>>>,
+}
+
 /// An open, validated, read-only store.
 pub struct Store {
     pub(crate) root: PathBuf,
@@ -79,6 +88,8 @@ pub struct Store {
     pub(crate) shard_starts: Vec<u64>,
     pub(crate) shard_frames: Vec<u64>,
     pub(crate) row_bytes: Vec<u64>,
+    /// `Some` for a store opened with [`Store::open_lazy`]; `shards` then holds no maps.
+    pub(crate) lazy: Option<LazyShards>,
 }
 
 impl std::fmt::Debug for Store {
@@ -120,7 +131,17 @@ impl Store {
     /// Opens and checks a store: manifest, episode table, every shard's size and header.
     /// Checksums are left to [`Store::verify`].
     pub fn open(root: impl AsRef<Path>, advice: Advice) -> Result<Store> {
-        Store::load(root.as_ref(), advice, None)
+        Store::load(root.as_ref(), advice, None, false)
+    }
+
+    /// Opens a store whose shard files may be missing (a local cache of a remote store):
+    /// the manifest, episode table and `stats.json` size are checked as by [`Store::open`],
+    /// but no shard is opened. A shard is opened, checked against the manifest (size and
+    /// header, as `open` does) and mapped when a gather first needs it or on
+    /// [`Store::attach_shard`]; a gather that needs a shard whose file is absent fails with
+    /// [`StoreError::ShardNotPresent`] before writing any output.
+    pub fn open_lazy(root: impl AsRef<Path>, advice: Advice) -> Result<Store> {
+        Store::load(root.as_ref(), advice, None, true)
     }
 
     /// With `problems`, shard failures are collected instead of returned (for `verify`).
@@ -128,6 +149,7 @@ impl Store {
         root: &Path,
         advice: Advice,
         mut problems: Option<&mut Vec<StoreError>>,
+        lazy: bool,
     ) -> Result<Store> {
         if !root.is_dir() {
             let what = if root.exists() {
@@ -222,6 +244,19 @@ impl Store {
             None
         };
         let opened: Vec<_> = match pool {
+            _ if lazy => manifest
+                .shards
+                .iter()
+                .map(|entry| {
+                    let path = root.join(&entry.file);
+                    let placeholder = Ok(Shard {
+                        path: path.clone(),
+                        map: None,
+                        offsets: Vec::new(),
+                    });
+                    (path, placeholder)
+                })
+                .collect(),
             Some(p) => p.install(|| {
                 manifest
                     .shards
@@ -272,6 +307,13 @@ impl Store {
         }
         let (buckets, bucket_shift) = build_buckets(&recs, at);
         let shard_frames = manifest.shards.iter().map(|s| s.num_frames).collect();
+        let lazy = lazy.then(|| LazyShards {
+            advice,
+            canonical_root,
+            slots: (0..manifest.shards.len())
+                .map(|_| Mutex::new(None))
+                .collect(),
+        });
         Ok(Store {
             root: root.into(),
             manifest,
@@ -285,6 +327,7 @@ impl Store {
             shard_starts,
             shard_frames,
             row_bytes,
+            lazy,
         })
     }
 
@@ -293,7 +336,7 @@ impl Store {
     pub fn verify_path(root: impl AsRef<Path>) -> Vec<StoreError> {
         let root = root.as_ref();
         let mut problems = Vec::new();
-        let store = match Store::load(root, Advice::Normal, Some(&mut problems)) {
+        let store = match Store::load(root, Advice::Normal, Some(&mut problems), false) {
             Ok(s) => s,
             Err(e) => {
                 problems.push(e);
@@ -340,6 +383,88 @@ impl Store {
 
     pub fn path(&self) -> &Path {
         &self.root
+    }
+
+    /// Whether the store was opened with [`Store::open_lazy`].
+    pub fn is_lazy(&self) -> bool {
+        self.lazy.is_some()
+    }
+
+    /// Lazy stores: opens, checks and maps shard `shard` now if it is not mapped yet; returns
+    /// whether it was newly mapped. Eager stores have every shard mapped: always `false`.
+    pub fn attach_shard(&self, shard: usize) -> Result<bool> {
+        self.check_shard_number(shard)?;
+        match &self.lazy {
+            None => Ok(false),
+            Some(_) => self.pin_shard(shard).map(|(_, new)| new),
+        }
+    }
+
+    /// Lazy stores: drops this store's map of shard `shard` (gathers running now keep theirs
+    /// until they finish), so the file can be deleted without pinning its disk space; a
+    /// later gather maps it again. Returns whether it was mapped. Eager stores: `false`.
+    pub fn release_shard(&self, shard: usize) -> Result<bool> {
+        self.check_shard_number(shard)?;
+        Ok(match &self.lazy {
+            None => false,
+            Some(l) => lock_slot(&l.slots[shard]).take().is_some(),
+        })
+    }
+
+    /// Shards mapped right now (all of them for an eager store).
+    pub fn attached_shards(&self) -> Vec<usize> {
+        match &self.lazy {
+            None => (0..self.shards.len()).collect(),
+            Some(l) => (0..l.slots.len())
+                .filter(|&i| lock_slot(&l.slots[i]).is_some())
+                .collect(),
+        }
+    }
+
+    fn check_shard_number(&self, shard: usize) -> Result<()> {
+        if shard >= self.shards.len() {
+            return Err(StoreError::arg(
+                "shard",
+                format!(
+                    "shard {shard} is out of range: the store has {} shards",
+                    self.shards.len()
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// A lazy store's map of `shard`, opening and checking the file if needed.
+    pub(crate) fn pin_shard(&self, shard: usize) -> Result<(Arc<Shard>, bool)> {
+        let lazy = self.lazy.as_ref().expect("pin_shard on a lazy store");
+        let mut slot = lock_slot(&lazy.slots[shard]);
+        if let Some(s) = slot.as_ref() {
+            return Ok((Arc::clone(s), false));
+        }
+        let entry = &self.manifest.shards[shard];
+        let path = self.root.join(&entry.file);
+        let mpath = self.root.join(MANIFEST_FILE);
+        confine(
+            &mpath,
+            &lazy.canonical_root,
+            &self.root,
+            &format!("shards[{shard}].file"),
+            &entry.file,
+        )?;
+        let opened = open_shard(
+            &path,
+            &self.manifest.features,
+            entry.num_frames,
+            entry.num_bytes,
+            lazy.advice,
+        )
+        .map_err(|e| match e {
+            StoreError::NotFound { path, .. } => StoreError::ShardNotPresent { path, shard },
+            other => other,
+        })?;
+        let opened = Arc::new(opened);
+        *slot = Some(Arc::clone(&opened));
+        Ok((opened, true))
     }
 
     /// The text of `stats.json`, checked against the manifest's size and xxh3-64; `None` for a
@@ -423,6 +548,12 @@ impl Store {
                 available: self.manifest.features.names(),
             })
     }
+}
+
+/// A poisoned slot only means another thread panicked while holding it; the slot itself is
+/// always a valid `Option`.
+fn lock_slot(slot: &Mutex<Option<Arc<Shard>>>) -> std::sync::MutexGuard<'_, Option<Arc<Shard>>> {
+    slot.lock().unwrap_or_else(|p| p.into_inner())
 }
 
 /// Bucket size: the average episode length rounded up to a power of two, so there are at
