@@ -172,8 +172,48 @@ class StoreWriter:
 
     @property
     def path(self) -> Path:
-        """The store directory."""
+        """The store directory (for a remote store: its directory in the local cache)."""
         return Path(self._core.path)
+
+    @property
+    def url(self) -> Optional[str]:
+        """The URL of a remote store; ``None`` for a local one."""
+        return None if self._remote is None else str(self._remote.url)
+
+    @property
+    def is_remote(self) -> bool:
+        """Whether shards come from a URL through the local cache."""
+        return self._remote is not None
+
+    def cache_stats(self) -> Optional[Dict[str, Any]]:
+        """A remote store's cache counters (this process): ``hits``, ``misses``,
+        ``hit_rate``, ``downloads``, ``bytes_downloaded``, ``prefetched``, ``evictions``,
+        ``failed_attempts``, and what the shared cache holds now (``resident_bytes``,
+        ``resident_shards``). ``None`` for a local store."""
+        return None if self._remote is None else self._remote.stats().as_dict()
+
+    def prefetch(self, index: Any) -> int:
+        """Remote stores: starts downloading, in the background, the shards holding the
+        global ids ``index`` (those not cached yet); returns how many shards were queued.
+        Timing only: gathers are the same with or without it. Local stores: returns 0."""
+        if self._remote is None:
+            return 0
+        return int(self._remote.prefetch(self._shards_of(_index_array(index, "index"))))
+
+    def prefetch_shards(self, shards: Iterable[int]) -> int:
+        """Like :meth:`prefetch`, by shard number."""
+        if self._remote is None:
+            return 0
+        return int(self._remote.prefetch(shards))
+
+    def _shards_of(self, idx: np.ndarray) -> List[int]:
+        """Shards holding the valid ids of ``idx`` (invalid ones are the gather's to report)."""
+        n = self.num_frames
+        idx = idx[(idx >= 0) & (idx < n)]
+        if idx.size == 0:
+            return []
+        episodes = np.searchsorted(self._starts, idx, side="right") - 1
+        return np.unique(self._shards[episodes]).tolist()
 
     @property
     def num_episodes(self) -> int:
@@ -289,11 +329,17 @@ class Store:
     pickles by path for ``spawn`` workers.
     """
 
-    def __init__(self, core: Any, advice: str = "random") -> None:
+    def __init__(
+        self, core: Any, advice: str = "random", remote: Optional[Any] = None, **reopen: Any
+    ) -> None:
         if not isinstance(core, _core.StoreCore):
             raise InvalidArgumentError("use Store.open(path) to open a store")
         self._core = core
         self._advice = advice
+        self._remote = remote  # a tempsample_rs.remote.RemoteCache for a URL
+        self._reopen = reopen  # the options that reopen this store (pickling)
+        if remote is not None:
+            remote.bind(core)
         manifest = json.loads(core.manifest_json)
         self._feature_specs: Dict[str, Dict[str, Any]] = {
             name: {"dtype": spec["dtype"], "shape": list(spec["shape"])}
@@ -313,29 +359,131 @@ class Store:
         self._stats_text: Optional[str] = None
 
     @classmethod
-    def open(cls, path: PathLike, *, advice: str = "random") -> Store:
+    def open(
+        cls,
+        path: PathLike,
+        *,
+        advice: str = "random",
+        lazy_shards: bool = False,
+        cache_dir: Optional[PathLike] = None,
+        cache_bytes: Optional[int] = None,
+        retries: int = 4,
+        retry_backoff: float = 0.25,
+        timeout: float = 30.0,
+        prefetch_threads: int = 4,
+    ) -> Store:
         """Opens and checks a store (manifest, episode table, shard sizes and headers).
 
         Args:
-            path: The store directory.
+            path: The store directory, or the URL of a remote store: ``http(s)://``,
+                ``file://``, or any fsspec URL (``s3://``, ``gs://``, ...; needs ``fsspec`` and
+                the protocol's package). See ``docs/remote.md``.
             advice: ``madvise`` hint for the shard maps: ``"random"`` (default; a cold random
                 gather faults in only the touched pages), ``"normal"`` (kernel read-around) or
                 ``"sequential"``.
+            lazy_shards: Local stores: do not open shards at open; each is opened, checked and
+                mapped when a gather first needs it (a missing shard then raises
+                :class:`~tempsample_rs.errors.ShardNotPresentError`). Remote stores are lazy.
+            cache_dir: Remote stores: the local cache directory (default
+                ``$TEMPSAMPLE_CACHE_DIR`` or ``~/.cache/tempsample_rs/stores``); processes
+                sharing it share downloads.
+            cache_bytes: Remote stores: the most shard bytes kept in the cache (default no
+                bound); least-recently-used shards are deleted beyond it.
+            retries: Remote stores: retries per download (dropped connection, HTTP 5xx, wrong
+                size or checksum); HTTP 404/401/403 are not retried.
+            retry_backoff: Remote stores: seconds before the first retry, doubling after
+                each (capped at 10 s).
+            timeout: Remote stores: seconds an HTTP request may stall.
+            prefetch_threads: Remote stores: background download threads (``0``: downloads
+                only in the gathering thread, no prefetch).
 
         Raises:
             StoreNotFoundError: no directory or a missing file.
             StoreFormatError: malformed manifest or unsupported format version.
             StoreCorruptError: sizes, headers or the episode table disagree with the manifest,
                 or the directory holds an uncommitted writer's files.
+            RemoteStoreError: a remote file could not be fetched or failed its checks.
         """
-        return cls(_core.StoreCore.open(os.fspath(path), advice), advice)
+        from tempsample_rs.remote import is_url
+
+        if is_url(path):
+            from tempsample_rs.remote import open_cache
+
+            url = str(path)
+            cache = open_cache(
+                url,
+                cache_dir,
+                cache_bytes,
+                retries=retries,
+                timeout=timeout,
+                backoff=retry_backoff,
+                prefetch_threads=prefetch_threads,
+            )
+            core = _core.StoreCore.open(os.fspath(cache.root), advice, True)
+            reopen = {
+                "url": url,
+                "cache_dir": os.fspath(cache.root.parent),
+                "cache_bytes": cache_bytes,
+                "retries": retries,
+                "retry_backoff": retry_backoff,
+                "timeout": timeout,
+                "prefetch_threads": prefetch_threads,
+            }
+            return cls(core, advice, cache, **reopen)
+        if cache_dir is not None or cache_bytes is not None:
+            raise InvalidArgumentError(
+                f"cache_dir and cache_bytes are for remote stores (a URL), not the local path "
+                f"{os.fspath(path)!r}"
+            )
+        core = _core.StoreCore.open(os.fspath(path), advice, bool(lazy_shards))
+        return cls(core, advice)
 
     # -- metadata ---------------------------------------------------------------------------
 
     @property
     def path(self) -> Path:
-        """The store directory."""
+        """The store directory (for a remote store: its directory in the local cache)."""
         return Path(self._core.path)
+
+    @property
+    def url(self) -> Optional[str]:
+        """The URL of a remote store; ``None`` for a local one."""
+        return None if self._remote is None else str(self._remote.url)
+
+    @property
+    def is_remote(self) -> bool:
+        """Whether shards come from a URL through the local cache."""
+        return self._remote is not None
+
+    def cache_stats(self) -> Optional[Dict[str, Any]]:
+        """A remote store's cache counters (this process): ``hits``, ``misses``,
+        ``hit_rate``, ``downloads``, ``bytes_downloaded``, ``prefetched``, ``evictions``,
+        ``failed_attempts``, and what the shared cache holds now (``resident_bytes``,
+        ``resident_shards``). ``None`` for a local store."""
+        return None if self._remote is None else self._remote.stats().as_dict()
+
+    def prefetch(self, index: Any) -> int:
+        """Remote stores: starts downloading, in the background, the shards holding the
+        global ids ``index`` (those not cached yet); returns how many shards were queued.
+        Timing only: gathers are the same with or without it. Local stores: returns 0."""
+        if self._remote is None:
+            return 0
+        return int(self._remote.prefetch(self._shards_of(_index_array(index, "index"))))
+
+    def prefetch_shards(self, shards: Iterable[int]) -> int:
+        """Like :meth:`prefetch`, by shard number."""
+        if self._remote is None:
+            return 0
+        return int(self._remote.prefetch(shards))
+
+    def _shards_of(self, idx: np.ndarray) -> List[int]:
+        """Shards holding the valid ids of ``idx`` (invalid ones are the gather's to report)."""
+        n = self.num_frames
+        idx = idx[(idx >= 0) & (idx < n)]
+        if idx.size == 0:
+            return []
+        episodes = np.searchsorted(self._starts, idx, side="right") - 1
+        return np.unique(self._shards[episodes]).tolist()
 
     @property
     def manifest(self) -> Dict[str, Any]:
@@ -427,17 +575,23 @@ class Store:
         return self.num_frames
 
     def __repr__(self) -> str:
+        where = self.url if self._remote is not None else str(self.path)
         return (
-            f"Store({str(self.path)!r}, num_frames={self.num_frames}, "
+            f"Store({where!r}, num_frames={self.num_frames}, "
             f"num_episodes={self.num_episodes}, num_tasks={self.num_tasks})"
         )
 
     def __reduce__(self) -> Tuple[Any, Tuple[Any, ...]]:
-        return (_reopen, (str(self.path), self._advice))
+        if self._remote is not None:
+            return (_reopen_remote, (self._advice, dict(self._reopen)))
+        return (_reopen, (str(self.path), self._advice, bool(self._core.lazy)))
 
     def verify(self) -> List[str]:
         """Runs every check, including full xxh3-64 checksums; returns the problems found
-        (empty list: the store is intact)."""
+        (empty list: the store is intact). A remote store downloads every shard through the
+        cache (each is checked on arrival)."""
+        if self._remote is not None:
+            return self._remote.verify()
         return list(self._core.verify())
 
     # -- gather -----------------------------------------------------------------------------
@@ -504,7 +658,12 @@ class Store:
             raise InvalidArgumentError(
                 f"out has arrays this gather does not produce: {sorted(reuse)}"
             )
-        self._core.gather_into(idx, ep, requests, meta, None if threads is None else int(threads))
+        nthreads = None if threads is None else int(threads)
+        if self._remote is None:
+            self._core.gather_into(idx, ep, requests, meta, nthreads)
+        else:
+            with self._remote.acquire(self._shards_of(idx)):
+                self._core.gather_into(idx, ep, requests, meta, nthreads)
         result.update(pads)
         result.update(zip(_META, meta))
         return result
@@ -574,8 +733,13 @@ class Store:
         return given
 
 
-def _reopen(path: str, advice: str) -> Store:
-    return Store.open(path, advice=advice)
+def _reopen(path: str, advice: str, lazy_shards: bool = False) -> Store:
+    return Store.open(path, advice=advice, lazy_shards=lazy_shards)
+
+
+def _reopen_remote(advice: str, options: Dict[str, Any]) -> Store:
+    options = dict(options)
+    return Store.open(options.pop("url"), advice=advice, **options)
 
 
 def verify(path: PathLike) -> List[str]:

@@ -161,6 +161,10 @@ class TemperatureSampledDataset(IterableDataset):
             (overall statistics), vectorised per batch; padded window rows are normalised
             too. Part of the configuration: a state saved with another mode is refused.
             :func:`tempsample_rs.stats.unnormalize` undoes it (e.g. for predicted actions).
+        prefetch_batches: Remote stores (``Store.open(url, ...)``): while a batch is gathered,
+            download in the background the shards of this worker's next ``prefetch_batches``
+            batches (default 4; ``0`` turns it off). Only timing changes: the batches, their
+            order and ``state_dict`` are the same. Ignored for local stores.
 
     Each batch is a dict of tensors: the features (and windows), ``*_is_pad``, ``index``,
     ``episode_index``, ``frame_index``, ``task_index`` (int64 ``[B]``) and ``step`` (0-d).
@@ -182,8 +186,18 @@ class TemperatureSampledDataset(IterableDataset):
         size_unit: str = "frames",
         gather_threads: Optional[int] = None,
         normalize: Any = None,
+        prefetch_batches: Optional[int] = None,
     ) -> None:
         super().__init__()
+        if prefetch_batches is not None and (
+            isinstance(prefetch_batches, bool)
+            or not isinstance(prefetch_batches, (int, np.integer))
+            or prefetch_batches < 0
+        ):
+            raise InvalidArgumentError(
+                f"prefetch_batches must be an integer >= 0 or None, got {prefetch_batches!r}"
+            )
+        self.prefetch_batches = 4 if prefetch_batches is None else int(prefetch_batches)
         self.store = store if isinstance(store, Store) else Store.open(store)
         self.batch_size = _positive_int(batch_size, "batch_size")
         self.total_steps = _positive_int(total_steps, "total_steps")
@@ -304,8 +318,23 @@ class TemperatureSampledDataset(IterableDataset):
                 batch[key] = torch.from_numpy(value)
         return batch
 
+    def _prefetch_shards(self, step: int) -> List[int]:
+        """Shards batch ``step`` of this rank reads (windows stay inside their episode, so
+        inside its shard)."""
+        drawn = self.sample_indices(step)
+        return np.unique(self.store.episode_shards[drawn["episode_index"]]).tolist()
+
     def __iter__(self) -> Iterator[Dict[str, torch.Tensor]]:
-        for step in self._steps():
+        steps = self._steps()
+        ahead = self.prefetch_batches if self.store.is_remote else 0
+        queued = 0  # steps[:queued] have been handed to the prefetcher
+        for k, step in enumerate(steps):
+            # Before gathering batch k, queue this worker's batches k+1 .. k+ahead (pure
+            # calls of the sampler: the stream is not touched).
+            queued = max(queued, k + 1)
+            while ahead and queued < min(len(steps), k + 1 + ahead):
+                self.store.prefetch_shards(self._prefetch_shards(steps[queued]))
+                queued += 1
             batch = self._batch_tensors(step)
             batch["step"] = torch.tensor(step, dtype=torch.int64)
             # Set before yielding: once the consumer holds batch `step`, it has step + 1.

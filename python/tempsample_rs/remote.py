@@ -1,0 +1,716 @@
+"""Remote stores: transports, a bounded shared local cache, and prefetch.
+
+``Store.open("https://host/openx", cache_dir=..., cache_bytes=...)`` (also ``file://``, and
+``s3://``, ``gs://``, ... through fsspec) lands here. What happens (``docs/remote.md``):
+
+- At open, the small files (``manifest.json``, the episode table, ``stats.json``, the
+  ``sources`` sidecars) are fetched into ``cache_dir/<store-id>/`` and the core opens that
+  directory *lazily*: sampling and the episode table work before any shard is local.
+- The unit of fetch and eviction is one shard file. A gather first makes the shards it
+  touches resident: download to a temp file beside the final name, fsync, check the size and
+  the xxh3-64 recorded in the manifest, then rename; a partial or corrupt download is never
+  visible under the final name.
+- The cache is bounded per store (``cache_bytes``): least-recently-used shards (file mtime,
+  refreshed on use) are deleted when a new one would not fit; shards the current gather needs
+  are never evicted. A gather needing more than ``cache_bytes`` raises.
+- Processes on one machine share the cache: a per-shard ``flock`` makes the second process wait
+  for the first's download and then find the file; eviction and "is it there, map it" run under
+  one more ``flock``, so a shard is never deleted between the check and the map.
+- Prefetch: a small thread pool downloads shards ahead of use (``prefetch``); the torch dataset
+  submits the shards of its next batches. Prefetch changes timing only.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import http.client
+import json
+import os
+import socket
+import threading
+import time
+import urllib.error
+import urllib.parse
+import urllib.request
+import weakref
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import IO, Any, Callable, Dict, Iterable, Iterator, List, Optional, Set, Tuple
+
+from tempsample_rs import _core
+from tempsample_rs.errors import InvalidArgumentError, RemoteStoreError
+
+__all__ = [
+    "CacheStats",
+    "DEFAULT_CACHE_DIR",
+    "RemoteCache",
+    "default_cache_dir",
+    "is_url",
+    "open_cache",
+]
+
+#: Schemes served without fsspec.
+BUILTIN_SCHEMES = ("http", "https", "file")
+#: Where caches go without ``cache_dir`` (``$TEMPSAMPLE_CACHE_DIR``, else the XDG cache dir).
+DEFAULT_CACHE_DIR = "~/.cache/tempsample_rs/stores"
+#: Optional files fetched at open if the remote has them (no checksum in the manifest).
+SIDECAR_FILES = ("sources.json", "source_episodes.npy")
+_CACHE_META = ".tempsample-cache"
+_CHUNK = 1 << 20
+_MAX_SMALL_FILE = 256 << 20
+
+
+def is_url(path: Any) -> bool:
+    """Whether ``path`` is a URL (``scheme://...``) rather than a local path."""
+    if not isinstance(path, str) or "://" not in path:
+        return False
+    scheme = path.split("://", 1)[0]
+    return bool(scheme) and scheme.replace("+", "").replace("-", "").replace(".", "").isalnum()
+
+
+def default_cache_dir() -> Path:
+    env = os.environ.get("TEMPSAMPLE_CACHE_DIR")
+    if env:
+        return Path(env).expanduser()
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    if xdg:
+        return Path(xdg) / "tempsample_rs" / "stores"
+    return Path(DEFAULT_CACHE_DIR).expanduser()
+
+
+# -- transports -------------------------------------------------------------------------------
+
+
+class _NotFound(Exception):
+    """The remote has no such file (not retried)."""
+
+
+class _Fatal(Exception):
+    """A failure that retrying cannot fix (permissions)."""
+
+
+class _Transport:
+    """Opens one file of the store for reading: ``(stream, length or None)``."""
+
+    def open(self, name: str) -> Tuple[IO[bytes], Optional[int]]:
+        raise NotImplementedError
+
+
+class _HttpTransport(_Transport):
+    def __init__(self, base: str, timeout: float) -> None:
+        self.base = base.rstrip("/")
+        self.timeout = timeout
+
+    def open(self, name: str) -> Tuple[IO[bytes], Optional[int]]:
+        url = f"{self.base}/{urllib.parse.quote(name)}"
+        req = urllib.request.Request(url, headers={"User-Agent": "tempsample_rs"})
+        try:
+            resp = urllib.request.urlopen(req, timeout=self.timeout)
+        except urllib.error.HTTPError as exc:
+            exc.close()
+            if exc.code in (404, 410):
+                raise _NotFound(f"HTTP {exc.code} {exc.reason}") from None
+            if exc.code in (401, 403):
+                raise _Fatal(f"HTTP {exc.code} {exc.reason}") from None
+            raise OSError(f"HTTP {exc.code} {exc.reason}") from None
+        except urllib.error.URLError as exc:
+            raise OSError(f"cannot connect: {exc.reason}") from None
+        length = resp.headers.get("Content-Length")
+        return resp, (int(length) if length is not None and length.isdigit() else None)
+
+
+class _FileTransport(_Transport):
+    def __init__(self, url: str) -> None:
+        parsed = urllib.parse.urlparse(url)
+        if parsed.netloc not in ("", "localhost"):
+            raise InvalidArgumentError(f"{url}: file:// URLs must name a local path")
+        self.root = Path(urllib.parse.unquote(parsed.path))
+
+    def open(self, name: str) -> Tuple[IO[bytes], Optional[int]]:
+        try:
+            f = open(self.root / name, "rb")
+        except FileNotFoundError:
+            raise _NotFound("no such file") from None
+        except PermissionError as exc:
+            raise _Fatal(str(exc)) from None
+        return f, os.fstat(f.fileno()).st_size
+
+
+class _FsspecTransport(_Transport):
+    def __init__(self, url: str) -> None:
+        try:
+            import fsspec
+        except ImportError:
+            raise RemoteStoreError(
+                f"{url}: opening a {url.split('://', 1)[0]}:// store needs the fsspec package "
+                "(pip install 'tempsample_rs[remote]', plus the protocol's own package, e.g. "
+                "s3fs or gcsfs); http(s):// and file:// work without it"
+            ) from None
+        try:
+            self.fs, root = fsspec.core.url_to_fs(url)
+        except (ImportError, ValueError) as exc:
+            raise RemoteStoreError(f"{url}: fsspec cannot open this URL: {exc}") from None
+        self.root = root.rstrip("/")
+
+    def open(self, name: str) -> Tuple[IO[bytes], Optional[int]]:
+        path = f"{self.root}/{name}"
+        try:
+            f = self.fs.open(path, "rb")
+        except FileNotFoundError:
+            raise _NotFound("no such file") from None
+        except PermissionError as exc:
+            raise _Fatal(str(exc)) from None
+        size = getattr(f, "size", None)
+        return f, (int(size) if isinstance(size, int) else None)
+
+
+def _transport(url: str, timeout: float) -> _Transport:
+    scheme = url.split("://", 1)[0].lower()
+    if scheme in ("http", "https"):
+        return _HttpTransport(url, timeout)
+    if scheme == "file":
+        return _FileTransport(url)
+    return _FsspecTransport(url)
+
+
+# -- cache ------------------------------------------------------------------------------------
+
+
+@dataclass
+class CacheStats:
+    """Counters of this process (children of a fork start from zero).
+
+    ``hits`` / ``misses``: shards a gather needed that were / were not resident when it asked
+    (a shard prefetched in time is a hit). ``downloads`` and ``bytes_downloaded`` count
+    verified shard downloads (prefetched ones included, also in ``prefetched``);
+    ``failed_attempts``: downloads retried (dropped connection, wrong size or checksum).
+    ``resident_bytes`` / ``resident_shards``: what the shared cache holds now.
+    """
+
+    hits: int = 0
+    misses: int = 0
+    downloads: int = 0
+    bytes_downloaded: int = 0
+    prefetched: int = 0
+    evictions: int = 0
+    failed_attempts: int = 0
+    resident_bytes: int = 0
+    resident_shards: int = 0
+
+    @property
+    def hit_rate(self) -> float:
+        total = self.hits + self.misses
+        return self.hits / total if total else 0.0
+
+    def as_dict(self) -> Dict[str, Any]:
+        out = asdict(self)
+        out["hit_rate"] = self.hit_rate
+        return out
+
+
+_LIVE: weakref.WeakSet[RemoteCache] = weakref.WeakSet()
+
+
+def _after_fork_in_child() -> None:
+    for cache in list(_LIVE):
+        cache._after_fork()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_after_fork_in_child)
+
+
+class RemoteCache:
+    """The local cache of one remote store; one per open :class:`~tempsample_rs.Store`.
+
+    Use :func:`open_cache`; the Store calls :meth:`acquire` around every gather.
+    """
+
+    def __init__(
+        self,
+        url: str,
+        root: Path,
+        manifest: Dict[str, Any],
+        transport: _Transport,
+        cache_bytes: Optional[int],
+        retries: int,
+        backoff: float,
+        prefetch_threads: int,
+    ) -> None:
+        self.url = url
+        self.root = root
+        self.cache_bytes = cache_bytes
+        self.retries = retries
+        self.backoff = backoff
+        self.prefetch_threads = prefetch_threads
+        self._transport = transport
+        self._meta = root / _CACHE_META
+        self._files: List[str] = [s["file"] for s in manifest["shards"]]
+        self._sizes: List[int] = [int(s["num_bytes"]) for s in manifest["shards"]]
+        self._hashes: List[int] = [int(s["xxh3_64"], 16) for s in manifest["shards"]]
+        self._core: Any = None  # set by the Store once the core has opened `root`
+        self._reset_process_state()
+        _LIVE.add(self)
+
+    def _reset_process_state(self) -> None:
+        self._mu = threading.Lock()
+        self._attached: Set[int] = set()
+        self._pins: Dict[int, int] = {}
+        self._touched: Set[int] = set()
+        self._last_flush = time.monotonic()
+        self._inflight: Set[int] = set()
+        self._queued_bytes = 0
+        self._executor: Optional[ThreadPoolExecutor] = None
+        self._held_fds: Set[int] = set()
+        self._fds_mu = threading.Lock()
+        self._stats = CacheStats()
+        self._prefetch_error: Optional[BaseException] = None
+        self._pid = os.getpid()
+
+    def _after_fork(self) -> None:
+        # Lock files another thread held at the fork: drop the child's copies, or the child
+        # would keep the parent's flock alive until it exits.
+        for fd in list(self._held_fds):
+            with contextlib.suppress(OSError):
+                os.close(fd)
+        attached = set(self._attached)  # the inherited maps stay valid in the child
+        self._reset_process_state()
+        self._attached = attached
+
+    def bind(self, core: Any) -> None:
+        self._core = core
+
+    # -- paths and locks --------------------------------------------------------------------
+
+    def shard_path(self, shard: int) -> Path:
+        return self.root / self._files[shard]
+
+    @contextlib.contextmanager
+    def _flock(self, name: str) -> Iterator[None]:
+        fd = os.open(self._meta / name, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        with self._fds_mu:
+            self._held_fds.add(fd)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            yield
+        finally:
+            with self._fds_mu:
+                self._held_fds.discard(fd)
+            os.close(fd)  # closing releases the flock
+
+    def _shard_lock(self, shard: int) -> contextlib.AbstractContextManager[None]:
+        return self._flock(f"shard-{shard:06d}.lock")
+
+    def _lru_lock(self) -> contextlib.AbstractContextManager[None]:
+        return self._flock("lru.lock")
+
+    # -- what the Store calls ---------------------------------------------------------------
+
+    @contextlib.contextmanager
+    def acquire(self, shards: Iterable[int]) -> Iterator[None]:
+        """Makes ``shards`` resident and mapped, and keeps this process from evicting them
+        until the block ends."""
+        wanted = sorted({int(s) for s in shards})
+        need = sum(self._sizes[s] for s in wanted)
+        if self.cache_bytes is not None and need > self.cache_bytes:
+            raise RemoteStoreError(
+                f"{self.url}: one gather needs {len(wanted)} shards of {need} bytes in total, "
+                f"more than cache_bytes = {self.cache_bytes}; raise cache_bytes or gather "
+                "fewer ids at once"
+            )
+        with self._mu:
+            for s in wanted:
+                self._pins[s] = self._pins.get(s, 0) + 1
+            unmapped = [s for s in wanted if s not in self._attached]
+            self._touched.update(s for s in wanted if s in self._attached)
+        try:
+            self._maybe_flush()  # before any eviction, so the LRU order is current
+            # Resident but not mapped by this process yet (another process or the prefetcher
+            # fetched it): a hit as well.
+            missing = [s for s in unmapped if not self.shard_path(s).exists()]
+            with self._mu:
+                self._stats.hits += len(wanted) - len(missing)
+                self._stats.misses += len(missing)
+            if len(missing) > 1 and self.prefetch_threads > 0:
+                self.prefetch(missing, limit=False)  # fetch them in parallel
+            for s in unmapped:
+                self._make_present(s, attach=True)
+            yield
+        finally:
+            with self._mu:
+                for s in wanted:
+                    left = self._pins[s] - 1
+                    if left:
+                        self._pins[s] = left
+                    else:
+                        del self._pins[s]
+
+    def prefetch(self, shards: Iterable[int], limit: bool = True) -> int:
+        """Downloads ``shards`` in the background (those not resident yet, in order); returns
+        how many were submitted. With ``limit``, at most a quarter of ``cache_bytes`` is
+        queued at a time, so prefetched shards do not evict each other before use. Errors are
+        not raised here: the gather that needs the shard retries and raises."""
+        if self.prefetch_threads <= 0:
+            return 0
+        cap = None if (self.cache_bytes is None or not limit) else max(self.cache_bytes // 4, 1)
+        submitted = 0
+        for s in shards:
+            s = int(s)
+            with self._mu:
+                if s in self._inflight or s in self._attached:
+                    continue
+                size = self._sizes[s]
+                if cap is not None and self._queued_bytes and self._queued_bytes + size > cap:
+                    break
+                self._inflight.add(s)
+                self._queued_bytes += size
+                if self._executor is None:
+                    self._executor = ThreadPoolExecutor(
+                        self.prefetch_threads, thread_name_prefix="tempsample-prefetch"
+                    )
+                executor = self._executor
+            executor.submit(self._prefetch_one, s, size)
+            submitted += 1
+        return submitted
+
+    def _prefetch_one(self, shard: int, size: int) -> None:
+        try:
+            path = self.shard_path(shard)
+            if path.exists():
+                with contextlib.suppress(OSError):
+                    os.utime(path)  # used soon: keep it away from the LRU end
+            else:
+                self._make_present(shard, attach=False, prefetch=True)
+        except BaseException as exc:  # noqa: B036 - reported by the gather that needs it
+            self._prefetch_error = exc
+        finally:
+            with self._mu:
+                self._inflight.discard(shard)
+                self._queued_bytes -= size
+
+    def stats(self) -> CacheStats:
+        """This process's counters plus what the shared cache holds now."""
+        with self._mu:
+            out = CacheStats(**asdict(self._stats))
+        present = self._resident()
+        out.resident_shards = len(present)
+        out.resident_bytes = sum(self._sizes[s] for s, _ in present)
+        return out
+
+    def verify(self) -> List[str]:
+        """Downloads (through the cache) and checks every shard; returns the problems."""
+        problems = []
+        for s in range(len(self._files)):
+            try:
+                with self.acquire([s]):
+                    pass
+            except RemoteStoreError as exc:
+                problems.append(str(exc))
+        return problems
+
+    def close(self) -> None:
+        with self._mu:
+            executor, self._executor = self._executor, None
+        if executor is not None:
+            executor.shutdown(wait=True, cancel_futures=True)
+
+    # -- residency --------------------------------------------------------------------------
+
+    def _resident(self) -> List[Tuple[int, float]]:
+        """``(shard, mtime)`` of every shard file in the cache."""
+        out = []
+        for s in range(len(self._files)):
+            try:
+                st = os.stat(self.shard_path(s))
+            except FileNotFoundError:
+                continue
+            out.append((s, st.st_mtime))
+        return out
+
+    def _make_present(self, shard: int, attach: bool, prefetch: bool = False) -> None:
+        path = self.shard_path(shard)
+        with self._shard_lock(shard):
+            with self._lru_lock():
+                if path.exists():
+                    os.utime(path)
+                    if attach:
+                        self._attach(shard)
+                    return
+            self._remove_stale_parts(shard)
+            tmp = self._download(shard)
+            try:
+                with self._lru_lock():
+                    self._evict_for(shard)
+                    os.replace(tmp, path)
+                    if attach:
+                        self._attach(shard)
+            finally:
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(tmp)
+            with self._mu:
+                self._stats.downloads += 1
+                self._stats.bytes_downloaded += self._sizes[shard]
+                if prefetch:
+                    self._stats.prefetched += 1
+
+    def _attach(self, shard: int) -> None:
+        self._core.attach_shard(shard)
+        with self._mu:
+            self._attached.add(shard)
+
+    def _evict_for(self, shard: int) -> None:
+        """Under the LRU lock: deletes least-recently-used shards until ``shard`` fits."""
+        if self.cache_bytes is None:
+            return
+        present = sorted(self._resident(), key=lambda p: (p[1], p[0]))
+        used = sum(self._sizes[s] for s, _ in present)
+        for s, _ in present:
+            if used + self._sizes[shard] <= self.cache_bytes:
+                break
+            if s == shard:
+                continue
+            with self._mu:
+                if self._pins.get(s):
+                    continue  # the current gather needs it
+                self._attached.discard(s)
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(self.shard_path(s))
+            self._core.release_shard(s)
+            used -= self._sizes[s]
+            with self._mu:
+                self._stats.evictions += 1
+        # Still over only when concurrent gathers of this process pin the rest.
+
+    def _maybe_flush(self) -> None:
+        """At most once a second: refresh the mtime of the shards used since the last flush
+        (the shared LRU order) and unmap shards another process evicted."""
+        now = time.monotonic()
+        if now - self._last_flush < 1.0:
+            return
+        with self._mu:
+            self._last_flush = now
+            touched, self._touched = self._touched, set()
+            attached = set(self._attached)
+        for s in attached:
+            path = self.shard_path(s)
+            try:
+                if s in touched:
+                    os.utime(path)
+                elif not path.exists():
+                    raise FileNotFoundError(path)
+            except FileNotFoundError:
+                with self._lru_lock():
+                    with self._mu:
+                        if self._pins.get(s) or path.exists():
+                            continue
+                        self._attached.discard(s)
+                    self._core.release_shard(s)
+
+    def _remove_stale_parts(self, shard: int) -> None:
+        # Under the shard lock nobody else downloads this shard: leftovers are a dead
+        # process's.
+        path = self.shard_path(shard)
+        prefix = f".{path.name}."
+        with contextlib.suppress(FileNotFoundError):
+            for entry in os.scandir(path.parent):
+                if entry.name.startswith(prefix) and entry.name.endswith(".part"):
+                    with contextlib.suppress(FileNotFoundError):
+                        os.unlink(entry.path)
+
+    # -- downloads --------------------------------------------------------------------------
+
+    def _download(self, shard: int) -> Path:
+        """Downloads a shard to a temp file beside its final name and checks it; returns the
+        temp path. Raises RemoteStoreError after the retries."""
+        name, size = self._files[shard], self._sizes[shard]
+        path = self.shard_path(shard)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}-{threading.get_ident()}.part")
+        self._fetch_with_retries(name, tmp, size, _xxh3_check(self._hashes[shard]))
+        return tmp
+
+    def _fetch_with_retries(
+        self,
+        name: str,
+        dest: Path,
+        size: Optional[int],
+        check: Optional[Callable[[Path], Optional[str]]] = None,
+        optional: bool = False,
+    ) -> None:
+        """Fetches ``name`` to ``dest`` with retries and exponential backoff; the size (if
+        given) and ``check`` must pass. A missing optional file leaves no ``dest``."""
+        attempts = self.retries + 1
+        failures: List[str] = []
+        for attempt in range(attempts):
+            if attempt:
+                time.sleep(min(self.backoff * (2 ** (attempt - 1)), 10.0))
+                with self._mu:
+                    self._stats.failed_attempts += 1
+            problem: Optional[str]
+            try:
+                received = self._fetch_once(name, dest, size)
+                if size is not None and received != size:
+                    problem = f"size mismatch: expected {size} bytes, received {received}"
+                else:
+                    problem = check(dest) if check is not None else None
+            except _NotFound as exc:
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(dest)
+                if optional:
+                    return
+                raise RemoteStoreError(f"{self.url}: {name}: not found ({exc})") from None
+            except _Fatal as exc:
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(dest)
+                raise RemoteStoreError(f"{self.url}: {name}: {exc}") from None
+            except (OSError, http.client.HTTPException, socket.timeout) as exc:
+                problem = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+            if problem is None:
+                return
+            failures.append(problem)
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(dest)
+        raise RemoteStoreError(
+            f"{self.url}: {name}: download failed after {attempts} attempt(s) "
+            f"({self.retries} retries); last error: {failures[-1]}"
+            + ("" if len(set(failures)) == 1 else f"; all errors: {'; '.join(failures)}")
+        )
+
+    def _fetch_once(self, name: str, dest: Path, size: Optional[int]) -> int:
+        stream, length = self._transport.open(name)
+        try:
+            if length is not None and size is not None and length != size:
+                raise OSError(f"the server announces {length} bytes, the manifest {size}")
+            received = 0
+            with open(dest, "wb") as f:
+                while True:
+                    chunk = stream.read(_CHUNK)
+                    if not chunk:
+                        break
+                    f.write(chunk)
+                    received += len(chunk)
+                    if size is not None and received > size:
+                        break
+                f.flush()
+                os.fsync(f.fileno())
+            if length is not None and received < length:
+                raise OSError(f"connection closed after {received} of {length} bytes")
+            return received
+        finally:
+            stream.close()
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}-{threading.get_ident()}.part")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _xxh3_check(want: int) -> Callable[[Path], Optional[str]]:
+    def check(received: Path) -> Optional[str]:
+        got, _ = _core.xxh3_file(os.fspath(received))
+        if got != want:
+            return f"xxh3-64 checksum mismatch: expected {want:016x}, got {got:016x}"
+        return None
+
+    return check
+
+
+def _fetch_file(
+    cache: RemoteCache, name: str, dest: Path, entry: Optional[Dict[str, Any]], optional: bool
+) -> bool:
+    """Fetches one small file to ``dest`` (checked against its manifest ``entry`` if given)
+    through a temp file; returns False if it is optional and the remote has none."""
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.with_name(f".{dest.name}.{os.getpid()}-{threading.get_ident()}.part")
+    size = None if entry is None else int(entry["num_bytes"])
+    check = None if entry is None else _xxh3_check(int(entry["xxh3_64"], 16))
+    try:
+        cache._fetch_with_retries(name, tmp, size, check, optional=optional)
+        if not tmp.exists():
+            return False
+        if tmp.stat().st_size > _MAX_SMALL_FILE:
+            raise RemoteStoreError(f"{cache.url}: {name}: larger than {_MAX_SMALL_FILE} bytes")
+        os.replace(tmp, dest)
+        return True
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+
+
+def open_cache(
+    url: str,
+    cache_dir: Optional[Any],
+    cache_bytes: Optional[int],
+    retries: int = 4,
+    timeout: float = 30.0,
+    backoff: float = 0.25,
+    prefetch_threads: int = 4,
+) -> RemoteCache:
+    """Fetches the manifest and the small files of the store at ``url`` into its cache
+    directory and returns the cache (the caller opens the core on ``cache.root``)."""
+    if cache_bytes is not None and (
+        isinstance(cache_bytes, bool) or not isinstance(cache_bytes, int) or cache_bytes <= 0
+    ):
+        raise InvalidArgumentError(f"cache_bytes must be an int > 0 or None, got {cache_bytes!r}")
+    for name, value in (("retries", retries), ("prefetch_threads", prefetch_threads)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise InvalidArgumentError(f"{name} must be an int >= 0, got {value!r}")
+    url = url.rstrip("/")
+    transport = _transport(url, float(timeout))
+    base = Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()
+    base.mkdir(parents=True, exist_ok=True)
+
+    # The manifest decides the store id, so it is fetched before anything else.
+    probe = RemoteCache(
+        url, base, {"shards": []}, transport, cache_bytes, retries, backoff, prefetch_threads
+    )
+    scratch = base / f".manifest.{os.getpid()}-{threading.get_ident()}.json"
+    try:
+        _fetch_file(probe, "manifest.json", scratch, None, optional=False)
+        manifest_bytes = scratch.read_bytes()
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(scratch)
+    try:
+        manifest = json.loads(manifest_bytes)
+        small = [(manifest["episodes"]["file"], manifest["episodes"])]
+        if manifest.get("stats"):
+            small.append((manifest["stats"]["file"], manifest["stats"]))
+        for s in manifest["shards"]:
+            int(s["num_bytes"]), int(s["xxh3_64"], 16), str(s["file"])
+    except (ValueError, KeyError, TypeError) as exc:
+        raise RemoteStoreError(
+            f"{url}: manifest.json is not a tempsample store manifest ({exc})"
+        ) from None
+    store_id = hashlib.sha256(url.encode() + b"\0" + manifest_bytes).hexdigest()[:20]
+    for name in [n for n, _ in small] + [s["file"] for s in manifest["shards"]]:
+        _check_name(url, name)
+    root = base / store_id
+    (root / _CACHE_META).mkdir(parents=True, exist_ok=True)
+    cache = RemoteCache(
+        url, root, manifest, transport, cache_bytes, retries, backoff, prefetch_threads
+    )
+    with cache._flock("open.lock"):
+        if not (root / "manifest.json").exists():
+            for name, entry in small:
+                _fetch_file(cache, name, root / name, entry, optional=False)
+            for name in SIDECAR_FILES:
+                _fetch_file(cache, name, root / name, None, optional=True)
+            (root / "shards").mkdir(exist_ok=True)
+            info = {"url": url, "manifest_sha256": hashlib.sha256(manifest_bytes).hexdigest()}
+            _write_atomic(root / _CACHE_META / "source.json", json.dumps(info).encode())
+            _write_atomic(root / "manifest.json", manifest_bytes)  # last: marks it complete
+    return cache
+
+
+def _check_name(url: str, name: str) -> None:
+    parts = name.split("/")
+    if name.startswith("/") or "\\" in name or any(p in ("", ".", "..") for p in parts):
+        raise RemoteStoreError(f"{url}: manifest.json names {name!r}, a path leaving the store")
