@@ -425,3 +425,20 @@ def test_torch_dataset_with_prefetch_matches_local(local, server, tmp_path):
     stats = remote.cache_stats()
     assert stats["prefetched"] > 0 and stats["hits"] > 0, stats
     assert stats["resident_bytes"] <= sum(sizes) // 2
+
+
+def test_dataloader_workers_share_the_cache(local, server, tmp_path):
+    pytest.importorskip("torch")
+    from tempsample_rs.torch import TemperatureSampledDataset
+    from torch.utils.data import DataLoader
+
+    remote = ts.Store.open(server.url, cache_dir=tmp_path)
+    kw = dict(mixture="cosine:1:5", batch_size=8, total_steps=24, seed=3, deltas=DELTAS)
+    ours = TemperatureSampledDataset(remote, prefetch_batches=3, **kw)
+    want = list(TemperatureSampledDataset(local, **kw))
+    got = list(DataLoader(ours, batch_size=None, num_workers=2))
+    assert [int(b["step"]) for b in got] == list(range(24))
+    for a, b in zip(got, want):
+        for k in b:
+            assert a[k].equal(b[k]), k
+    assert set(server.shard_requests().values()) == {1}

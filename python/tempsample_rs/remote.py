@@ -262,7 +262,8 @@ class RemoteCache:
         self._touched: Set[int] = set()
         self._last_flush = time.monotonic()
         self._inflight: Set[int] = set()
-        self._queued_bytes = 0
+        # Prefetched (or being prefetched) and not used by a gather yet: shard -> bytes.
+        self._ahead: Dict[int, int] = {}
         self._executor: Optional[ThreadPoolExecutor] = None
         self._held_fds: Set[int] = set()
         self._fds_mu = threading.Lock()
@@ -325,6 +326,8 @@ class RemoteCache:
             for s in wanted:
                 self._pins[s] = self._pins.get(s, 0) + 1
             unmapped = [s for s in wanted if s not in self._attached]
+            for s in wanted:
+                self._ahead.pop(s, None)
             self._touched.update(s for s in wanted if s in self._attached)
         try:
             self._maybe_flush()  # before any eviction, so the LRU order is current
@@ -350,9 +353,10 @@ class RemoteCache:
 
     def prefetch(self, shards: Iterable[int], limit: bool = True) -> int:
         """Downloads ``shards`` in the background (those not resident yet, in order); returns
-        how many were submitted. With ``limit``, at most a quarter of ``cache_bytes`` is
-        queued at a time, so prefetched shards do not evict each other before use. Errors are
-        not raised here: the gather that needs the shard retries and raises."""
+        how many were submitted. With ``limit``, shards prefetched and not used by a gather
+        yet hold at most a quarter of ``cache_bytes``, so that prefetching neither evicts
+        what is in use nor evicts its own shards before they are read. Errors are not raised
+        here: the gather that needs the shard retries and raises."""
         if self.prefetch_threads <= 0:
             return 0
         cap = None if (self.cache_bytes is None or not limit) else max(self.cache_bytes // 4, 1)
@@ -360,36 +364,40 @@ class RemoteCache:
         for s in shards:
             s = int(s)
             with self._mu:
-                if s in self._inflight or s in self._attached:
+                if s in self._inflight or s in self._attached or s in self._ahead:
                     continue
                 size = self._sizes[s]
-                if cap is not None and self._queued_bytes and self._queued_bytes + size > cap:
+                ahead = sum(self._ahead.values())
+                if cap is not None and ahead and ahead + size > cap:
                     break
                 self._inflight.add(s)
-                self._queued_bytes += size
+                if limit:
+                    self._ahead[s] = size
                 if self._executor is None:
                     self._executor = ThreadPoolExecutor(
                         self.prefetch_threads, thread_name_prefix="tempsample-prefetch"
                     )
                 executor = self._executor
-            executor.submit(self._prefetch_one, s, size)
+            executor.submit(self._prefetch_one, s)
             submitted += 1
         return submitted
 
-    def _prefetch_one(self, shard: int, size: int) -> None:
+    def _prefetch_one(self, shard: int) -> None:
+        downloaded = False
         try:
             path = self.shard_path(shard)
             if path.exists():
                 with contextlib.suppress(OSError):
                     os.utime(path)  # used soon: keep it away from the LRU end
             else:
-                self._make_present(shard, attach=False, prefetch=True)
+                downloaded = self._make_present(shard, attach=False, prefetch=True)
         except BaseException as exc:  # noqa: B036 - reported by the gather that needs it
             self._prefetch_error = exc
         finally:
             with self._mu:
                 self._inflight.discard(shard)
-                self._queued_bytes -= size
+                if not downloaded:
+                    self._ahead.pop(shard, None)
 
     def stats(self) -> CacheStats:
         """This process's counters plus what the shared cache holds now."""
@@ -430,7 +438,9 @@ class RemoteCache:
             out.append((s, st.st_mtime))
         return out
 
-    def _make_present(self, shard: int, attach: bool, prefetch: bool = False) -> None:
+    def _make_present(self, shard: int, attach: bool, prefetch: bool = False) -> bool:
+        """Downloads ``shard`` unless it is in the cache (waiting for another process's
+        download of it); maps it with ``attach``. Returns whether this call downloaded it."""
         path = self.shard_path(shard)
         with self._shard_lock(shard):
             with self._lru_lock():
@@ -438,7 +448,7 @@ class RemoteCache:
                     os.utime(path)
                     if attach:
                         self._attach(shard)
-                    return
+                    return False
             self._remove_stale_parts(shard)
             tmp = self._download(shard)
             try:
@@ -455,6 +465,7 @@ class RemoteCache:
                 self._stats.bytes_downloaded += self._sizes[shard]
                 if prefetch:
                     self._stats.prefetched += 1
+        return True
 
     def _attach(self, shard: int) -> None:
         self._core.attach_shard(shard)
@@ -476,6 +487,7 @@ class RemoteCache:
                 if self._pins.get(s):
                     continue  # the current gather needs it
                 self._attached.discard(s)
+                self._ahead.pop(s, None)
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(self.shard_path(s))
             self._core.release_shard(s)
