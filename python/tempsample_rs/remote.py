@@ -268,8 +268,8 @@ class RemoteCache:
         self._held_fds: Set[int] = set()
         self._fds_mu = threading.Lock()
         self._stats = CacheStats()
+        # The last error a background download hit (for debugging; not raised).
         self._prefetch_error: Optional[BaseException] = None
-        self._pid = os.getpid()
 
     def _after_fork(self) -> None:
         # Lock files another thread held at the fork: drop the child's copies, or the child
