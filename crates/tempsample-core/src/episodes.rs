@@ -237,6 +237,63 @@ impl EpisodeTable {
         (entry, k - entry.task_offset)
     }
 
+    /// [`guide_slot`](Self::guide_slot) without bounds checks, for the sampler's hot loop.
+    ///
+    /// # Safety
+    /// `task < num_tasks` and `k < task_frames[task]`.
+    #[inline(always)]
+    pub unsafe fn guide_slot_unchecked(&self, task: usize, k: u64) -> usize {
+        debug_assert!(task < self.num_tasks && k < self.task_frames[task]);
+        // SAFETY: task < num_tasks per the contract; both arrays have num_tasks entries.
+        unsafe {
+            *self.guide_offsets.get_unchecked(task)
+                + (k >> *self.guide_shift.get_unchecked(task)) as usize
+        }
+    }
+
+    /// [`window`](Self::window) without bounds checks.
+    ///
+    /// # Safety
+    /// `slot` comes from `guide_slot(task, k)` with `task < num_tasks` and
+    /// `k < task_frames[task]`: then `slot + 1` is inside the task's guide range.
+    #[inline(always)]
+    pub unsafe fn window_unchecked(&self, task: usize, slot: usize) -> (usize, usize) {
+        debug_assert!(task < self.num_tasks && slot + 1 < self.guide_offsets[task + 1]);
+        // SAFETY: per the contract.
+        unsafe {
+            let base = *self.task_offsets.get_unchecked(task);
+            (
+                base + *self.guide.get_unchecked(slot) as usize,
+                base + *self.guide.get_unchecked(slot + 1) as usize,
+            )
+        }
+    }
+
+    /// Address of entry `i` (for prefetching; never dereferenced here, so any `i` is fine).
+    #[inline(always)]
+    pub fn entry_addr(&self, i: usize) -> *const Entry {
+        self.entries.as_ptr().wrapping_add(i)
+    }
+
+    /// [`locate_in`](Self::locate_in) without bounds checks.
+    ///
+    /// # Safety
+    /// `(lo, hi)` comes from [`window_unchecked`](Self::window_unchecked) for a frame `k` of
+    /// the same task.
+    #[inline(always)]
+    pub unsafe fn locate_in_unchecked(&self, lo: usize, hi: usize, k: u64) -> (&Entry, u64) {
+        debug_assert!(lo <= hi && hi < self.entries.len());
+        // SAFETY: lo <= hi < entries.len() per the contract. The first entry of a window starts
+        // at or before k, so j >= 1. (Bisection compiles to conditional moves; a forward scan
+        // of the 1-3 entries would mispredict its exit.)
+        unsafe {
+            let window = self.entries.get_unchecked(lo..=hi);
+            let j = window.partition_point(|e| e.task_offset <= k) - 1;
+            let entry = window.get_unchecked(j);
+            (entry, k - entry.task_offset)
+        }
+    }
+
     /// Frame `k` (< task_frames[task]) of `task` -> (episode, frame within the episode).
     #[inline]
     pub fn locate(&self, task: usize, k: u64) -> (u32, u64) {

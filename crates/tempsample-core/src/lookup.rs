@@ -8,7 +8,7 @@
 //! (its entries have arrived). A burst of prefetches per block would leave the first samples
 //! of each block waiting; the steady ring does not.
 
-use crate::episodes::EpisodeTable;
+use crate::episodes::{Entry, EpisodeTable};
 use crate::parallel::SharedSlice;
 
 /// Samples between the stages; 2 * DISTANCE misses are in flight.
@@ -36,6 +36,9 @@ pub(crate) struct LookupPipeline<'a> {
     task: [u32; RING],
     k: [u64; RING],
     slot: [usize; RING],
+    /// Entry window of each sample, read from the guide when its slot has arrived.
+    lo: [u32; RING],
+    hi: [u32; RING],
 }
 
 impl<'a> LookupPipeline<'a> {
@@ -50,17 +53,21 @@ impl<'a> LookupPipeline<'a> {
             task: [0; RING],
             k: [0; RING],
             slot: [0; RING],
+            lo: [0; RING],
+            hi: [0; RING],
         }
     }
 
     /// Queues output row `out` = frame `k` of `task`.
     ///
     /// # Safety
-    /// `out` must be in bounds of the outputs and written by no other thread.
+    /// `out` must be in bounds of the outputs and written by no other thread; `task` is a task
+    /// of the table and `k < task_frames[task]`.
     #[inline(always)]
     pub unsafe fn push(&mut self, out: usize, task: usize, k: u64) {
         let r = self.pushed % RING;
-        let slot = self.table.guide_slot(task, k);
+        // SAFETY: task and k are in range per the contract.
+        let slot = unsafe { self.table.guide_slot_unchecked(task, k) };
         prefetch(self.table.guide_ptr(slot));
         self.out[r] = out;
         self.task[r] = task as u32;
@@ -94,10 +101,19 @@ impl<'a> LookupPipeline<'a> {
     #[inline(always)]
     fn stage(&mut self) {
         let r = self.staged % RING;
-        let (lo, hi) = self.table.window(self.task[r] as usize, self.slot[r]);
-        let (first, last) = self.table.window_ptrs(lo, hi);
-        prefetch(first);
-        prefetch(last);
+        // SAFETY: slot came from guide_slot_unchecked of this task and an in-range k (push).
+        let (lo, hi) = unsafe {
+            self.table
+                .window_unchecked(self.task[r] as usize, self.slot[r])
+        };
+        // A window can straddle cache lines: fetch both ends.
+        prefetch(self.table.entry_addr(lo));
+        prefetch(
+            (self.table.entry_addr(hi) as *const u8).wrapping_add(std::mem::size_of::<Entry>() - 1),
+        );
+        // Entry indices fit u32: the table refuses more than u32::MAX episodes.
+        self.lo[r] = lo as u32;
+        self.hi[r] = hi as u32;
         self.staged += 1;
     }
 
@@ -105,9 +121,11 @@ impl<'a> LookupPipeline<'a> {
     unsafe fn resolve(&mut self) {
         let r = self.resolved % RING;
         let task = self.task[r] as usize;
-        // Recomputing the window (its guide slot is in cache now) beats carrying it in the ring.
-        let (lo, hi) = self.table.window(task, self.slot[r]);
-        let (entry, frame) = self.table.locate_in(lo, hi, self.k[r]);
+        // SAFETY: the window was computed for this sample's task and k (stage).
+        let (entry, frame) = unsafe {
+            self.table
+                .locate_in_unchecked(self.lo[r] as usize, self.hi[r] as usize, self.k[r])
+        };
         let i = self.out[r];
         // SAFETY: the caller of push owns row i.
         unsafe {

@@ -131,25 +131,25 @@ impl<'a, T> SharedSlice<'a, T> {
     /// Writes `value` at `index`.
     ///
     /// # Safety
-    /// No other thread may access `index` while this `SharedSlice` is alive.
+    /// `index < len`, and no other thread may access `index` while this `SharedSlice` is alive.
     #[inline(always)]
     pub unsafe fn write(&self, index: usize, value: T) {
-        assert!(index < self.len);
-        // SAFETY: in bounds (checked above); exclusive per the caller's contract.
+        debug_assert!(index < self.len);
+        // SAFETY: in bounds and exclusive per the caller's contract.
         unsafe { self.ptr.add(index).write(value) }
     }
 
     /// Reads the value at `index`.
     ///
     /// # Safety
-    /// No other thread may write `index` while this `SharedSlice` is alive.
+    /// `index < len`, and no other thread may write `index` while this `SharedSlice` is alive.
     #[inline(always)]
     pub unsafe fn read(&self, index: usize) -> T
     where
         T: Copy,
     {
-        assert!(index < self.len);
-        // SAFETY: in bounds (checked above); no concurrent writer per the caller's contract.
+        debug_assert!(index < self.len);
+        // SAFETY: in bounds, no concurrent writer, per the caller's contract.
         unsafe { self.ptr.add(index).read() }
     }
 }
