@@ -283,15 +283,22 @@ impl EpisodeTable {
     #[inline(always)]
     pub unsafe fn locate_in_unchecked(&self, lo: usize, hi: usize, k: u64) -> (&Entry, u64) {
         debug_assert!(lo <= hi && hi < self.entries.len());
-        // SAFETY: lo <= hi < entries.len() per the contract. The first entry of a window starts
-        // at or before k, so j >= 1. (Bisection compiles to conditional moves; a forward scan
-        // of the 1-3 entries would mispredict its exit.)
-        unsafe {
-            let window = self.entries.get_unchecked(lo..=hi);
-            let j = window.partition_point(|e| e.task_offset <= k) - 1;
-            let entry = window.get_unchecked(j);
-            (entry, k - entry.task_offset)
-        }
+        // The window's first entry starts at or before k; the answer is the last one that does.
+        // Windows of up to 3 entries (the common case: buckets are about one mean episode long)
+        // are decided with two comparisons and no branch that depends on k; longer ones bisect.
+        // SAFETY (all reads): lo <= i <= hi < entries.len() per the contract.
+        let offset = |i: usize| unsafe { self.entries.get_unchecked(i).task_offset };
+        let j = if hi - lo <= 2 {
+            let (i1, i2) = ((lo + 1).min(hi), (lo + 2).min(hi));
+            lo + ((i1 > lo) & (offset(i1) <= k)) as usize + ((i2 > i1) & (offset(i2) <= k)) as usize
+        } else {
+            // SAFETY: as above.
+            let window = unsafe { self.entries.get_unchecked(lo..=hi) };
+            lo + window.partition_point(|e| e.task_offset <= k) - 1
+        };
+        // SAFETY: lo <= j <= hi.
+        let entry = unsafe { self.entries.get_unchecked(j) };
+        (entry, k - entry.task_offset)
     }
 
     /// Frame `k` (< task_frames[task]) of `task` -> (episode, frame within the episode).
@@ -357,6 +364,37 @@ mod tests {
             e_prev = e;
             f_prev = Some(f);
         }
+    }
+
+    /// The unchecked hot-path lookup agrees with the checked one on every frame, for windows
+    /// of every size (many short episodes per bucket, and buckets inside one long episode).
+    #[test]
+    fn unchecked_lookup_matches_on_every_frame() {
+        let mut lengths: Vec<i64> = (0..300).map(|e| 1 + (e * 7919 % 13)).collect();
+        lengths.extend([500, 1, 1, 1, 1, 1, 1, 2, 900, 3]);
+        let tasks: Vec<i64> = (0..lengths.len() as i64).map(|e| e % 4).collect();
+        let t = EpisodeTable::new(&lengths, &tasks, None).unwrap();
+        let mut widths = std::collections::BTreeSet::new();
+        for task in 0..4 {
+            for k in 0..t.task_frames()[task] {
+                // SAFETY: task < num_tasks and k < task_frames[task].
+                let (entry, frame) = unsafe {
+                    let slot = t.guide_slot_unchecked(task, k);
+                    let (lo, hi) = t.window_unchecked(task, slot);
+                    widths.insert(hi - lo);
+                    t.locate_in_unchecked(lo, hi, k)
+                };
+                assert_eq!(
+                    (entry.episode, frame),
+                    t.locate(task, k),
+                    "task {task} k {k}"
+                );
+            }
+        }
+        assert!(
+            widths.len() >= 4 && widths.iter().any(|&w| w > 2),
+            "{widths:?}"
+        );
     }
 
     #[test]
