@@ -120,31 +120,139 @@ def test_adamw_first_steps_match_the_closed_form():
     assert torch.allclose(p.detach(), want * (1 - 0.05) - 0.1 * torch.sign(g), atol=1e-6)
 
 
-def test_normalization_stats_match_numpy(tmp_path):
+def test_normalization_stats_come_from_store_stats(tmp_path):
     store = build_store(tmp_path / "store")
+    assert store.stats is not None
     stats = normalization_stats(store)
     all_obs = store.gather(np.arange(store.num_frames))["observation.state"]
     np.testing.assert_allclose(stats["obs_mean"], all_obs.mean(0), rtol=1e-5)
     np.testing.assert_allclose(stats["obs_std"], np.maximum(all_obs.std(0), 1e-2), rtol=1e-4)
+    ref = store.stats["features"]["action"]
+    np.testing.assert_array_equal(stats["act_mean"], np.float32(ref["mean"]))
+    np.testing.assert_array_equal(stats["act_std"], np.maximum(np.float32(ref["std"]), 1e-3))
 
 
-def test_relative_features_are_appended_and_normalised(tmp_path):
-    from tempsample_rs.policy import augment_obs
+def test_store_without_stats_computes_them_with_a_warning(tmp_path):
+    from tempsample_rs.stats import compute_stats
 
     store = build_store(tmp_path / "store")
+    want = normalization_stats(store)
+    with ts.StoreWriter(tmp_path / "bare", features=store.features, stats=False) as w:
+        for e in range(store.num_episodes):
+            start, n = int(store.episode_starts[e]), int(store.episode_lengths[e])
+            frames = store.gather(np.arange(start, start + n))
+            data = {k: frames[k] for k in ("observation.state", "action")}
+            w.add_episode(store.task_names[store.episode_tasks[e]], data)
+    bare = ts.Store.open(tmp_path / "bare")
+    assert bare.stats is None
+    with pytest.warns(UserWarning, match="no statistics"):
+        got = normalization_stats(bare)
+    for k in want:
+        np.testing.assert_allclose(got[k], want[k], rtol=1e-6)
+    assert compute_stats(bare)["features"]["action"]["count"] == bare.num_frames
+
+
+def test_training_batches_are_normalised_as_numpy_computes(tmp_path, monkeypatch):
+    """The batches the loss sees: (raw store windows - store mean) / floored store std."""
+    import tempsample_rs.torch as ts_torch
+
+    store = build_store(tmp_path / "store")
+    config = PolicyConfig(**CONFIG)
+    seen = []
+    real_iter = ts_torch.TemperatureSampledDataset.__iter__
+
+    def spy(self):
+        for batch in real_iter(self):
+            seen.append((self, {k: v.clone() for k, v in batch.items()}))
+            yield batch
+
+    monkeypatch.setattr(ts_torch.TemperatureSampledDataset, "__iter__", spy)
+    train_policy(store, 5.0, config, seed=2, progress=False)
+    assert len(seen) == config.steps
+    st = store.stats["features"]
+    floors = {"observation.state": 1e-2, "action": 1e-3}
+    for ds, batch in seen[:3]:
+        step = int(batch["step"])
+        drawn = ds.sample_indices(step)
+        raw = store.gather(drawn["index"], deltas=ds.deltas, features=ds.features)
+        for key, floor in floors.items():
+            mean = np.asarray(st[key]["mean"], np.float32)
+            std = np.maximum(np.asarray(st[key]["std"], np.float32), np.float32(floor))
+            np.testing.assert_allclose(
+                batch[key].numpy(), (raw[key] - mean) / std, rtol=1e-6, atol=1e-6
+            )
+        np.testing.assert_array_equal(batch["action_is_pad"].numpy(), raw["action_is_pad"])
+
+
+def test_train_save_load_predict_round_trip(tmp_path):
+    store = build_store(tmp_path / "store")
+    config = PolicyConfig(**CONFIG, relative=[[1, 0, 1], [2, 0, 1]])
+    result = train_policy(store, 1.0, config, checkpoint=tmp_path / "r.pt", progress=False)
+    ckpt = load_checkpoint(tmp_path / "r.pt")
+    assert ckpt["format"] == "tempsample_rs.policy/2"
+    for k, v in normalization_stats(store).items():
+        np.testing.assert_array_equal(ckpt["stats"][k], v)
+        np.testing.assert_array_equal(getattr(result.model, k).numpy(), v)
+    assert ckpt["data"]["config"]["normalize"]["modes"] == {
+        "action": "mean_std",
+        "observation.state": "mean_std",
+    }
+    loaded = load_policy(tmp_path / "r.pt")
+    raw = store.gather(np.arange(8), deltas={"observation.state": [-1, 0]})["observation.state"]
+    obs, task = torch.from_numpy(raw), torch.arange(8) % store.num_tasks
+    a = result.model.predict(obs, task)
+    b = loaded.model.predict(obs, task)
+    assert torch.equal(a, b)
+    # predict = un-normalise(forward(normalise(raw))) with the stored statistics.
+    st = ckpt["stats"]
+    z = torch.from_numpy((raw - st["obs_mean"]) / st["obs_std"])
+    with torch.no_grad():
+        want = loaded.model(z, task) * torch.from_numpy(st["act_std"]) + torch.from_numpy(
+            st["act_mean"]
+        )
+    torch.testing.assert_close(b, want, rtol=1e-5, atol=1e-5)
+    # The sim wrapper feeds the same raw history.
+    policy = ChunkedPolicy(loaded.model, store.task_names, 2, index_names=store.task_names)
+    np.testing.assert_allclose(policy(raw[0, 1], 0), b[0, 0].numpy(), rtol=1e-5, atol=1e-6)
+
+
+def test_relative_features_from_normalised_inputs_match_numpy(tmp_path):
+    from tempsample_rs.policy import augment_obs, relative_features
+
     obs = np.array([[1.0, 2.0, 4.0]], dtype=np.float32)
     np.testing.assert_array_equal(augment_obs(obs, [[2, 0, 1]]), [[1.0, 2.0, 4.0, 3.0]])
-    assert torch.equal(
-        augment_obs(torch.from_numpy(obs), [[1, 0, 2]]), torch.tensor([[1.0, 2, 4, 1, 2]])
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(5, 2, 6)) * [1, 2, 3, 4, 5, 6] + [10, -3, 0, 7, 1, 2]
+    mean, std = x.reshape(-1, 6).mean(0), np.maximum(x.reshape(-1, 6).std(0), 1e-2)
+    std[5] = 1e-2  # a floored dimension
+    rel = [[0, 3, 2], [5, 1, 1]]
+    # Documented: (raw difference - difference of means) / sqrt(std_a^2 + std_b^2).
+    ia, ib = np.array([0, 1, 5]), np.array([3, 4, 1])
+    want = ((x[..., ia] - x[..., ib]) - (mean[ia] - mean[ib])) / np.sqrt(
+        std[ia] ** 2 + std[ib] ** 2
     )
+    z = (x - mean) / std
+    np.testing.assert_allclose(relative_features(z, std, rel), want, rtol=1e-10, atol=1e-12)
+    got = relative_features(torch.from_numpy(z), torch.from_numpy(std), rel)
+    np.testing.assert_allclose(got.numpy(), want, rtol=1e-10, atol=1e-12)
+    # Inside the model: appended after the normalised observation.
+    store = build_store(tmp_path / "store")
     config = PolicyConfig(**CONFIG, relative=[[1, 0, 1]])
-    result = train_policy(store, 1.0, config, progress=False)
-    assert result.model.obs_mean.shape == (4,)
-    # obs[1] - obs[0] is 0.25 in every frame of this store: its mean is exact, its std floored.
-    assert abs(float(result.model.obs_mean[3]) - 0.25) < 1e-6
-    assert float(result.model.obs_std[3]) == pytest.approx(1e-2)
+    model = train_policy(store, 1.0, config, progress=False).model
+    assert model.obs_mean.shape == (3,)
+    zz = torch.randn(4, 2, 3)
+    s = model.obs_std
+    expect = (zz[..., 1:2] * s[1] - zz[..., 0:1] * s[0]) / torch.sqrt(s[1] ** 2 + s[0] ** 2)
+    torch.testing.assert_close(model.inputs(zz), torch.cat([zz, expect], -1))
     with pytest.raises(ts.InvalidArgumentError, match="reaches past obs_dim"):
         train_policy(store, 1.0, PolicyConfig(**CONFIG, relative=[[2, 0, 2]]), progress=False)
+
+
+def test_old_checkpoint_format_is_refused(tmp_path):
+    old = tmp_path / "old.pt"
+    torch.save({"format": "tempsample_rs.policy/1"}, old)
+    with pytest.raises(ts.InvalidArgumentError, match="retrain"):
+        load_checkpoint(old)
 
 
 def test_bad_config_and_checkpoint_errors(tmp_path):

@@ -2,7 +2,16 @@
 
 The policy is an MLP: input = the last ``obs_horizon`` observations (flattened, normalised with the
 store's per-dimension mean / std) and a one-hot of the task; output = a chunk of ``chunk`` future
-actions (normalised the same way). The loss is L1 (or MSE) over the chunk, masked by
+actions (normalised the same way).
+
+Normalisation happens in the data path, not in the model: :func:`train_policy` builds the
+dataset with ``TemperatureSampledDataset(..., normalize=Normalizer(...))`` from the statistics
+the store's writer computed (``store.stats``; :func:`normalization_stats`), so batches arrive
+normalised (vectorised per batch, no per-sample Python and no extra pass over the data). The
+model keeps the same statistics as buffers (they travel in the checkpoint) so that
+:meth:`BCPolicy.predict` normalises raw observations and un-normalises predicted actions exactly
+as training did. Derived ``relative`` features are computed inside the model from the normalised
+inputs (:func:`relative_features`). The loss is L1 (or MSE) over the chunk, masked by
 ``action_is_pad`` so windows that run past an episode's end do not teach "repeat the last action".
 At run time :class:`ChunkedPolicy` executes the first ``execute`` actions of a chunk and then
 re-plans from the newest observations (action chunking, as in ACT / Diffusion Policy).
@@ -39,7 +48,11 @@ __all__ = [
     "ChunkedPolicy",
     "AdamW",
     "TrainResult",
+    "OBS_STD_FLOOR",
+    "ACT_STD_FLOOR",
     "normalization_stats",
+    "dataset_normalizer",
+    "relative_features",
     "augment_obs",
     "train_policy",
     "save_checkpoint",
@@ -48,8 +61,17 @@ __all__ = [
     "evaluate_policy",
 ]
 
-#: Value of a checkpoint's ``format`` key.
-CHECKPOINT_FORMAT = "tempsample_rs.policy/1"
+#: Value of a checkpoint's ``format`` key. Version 2: inputs normalised by the dataset from
+#: ``store.stats``, relative features derived from the normalised inputs. Version-1 checkpoints
+#: (normalisation inside the model, relative features with their own statistics) are refused.
+CHECKPOINT_FORMAT = "tempsample_rs.policy/2"
+_OLD_FORMATS = ("tempsample_rs.policy/1",)
+#: Floors of the observation and action stds used for normalisation: a dimension that is
+#: (nearly) constant in the data (a fixture that never moves in these demos) is not blown up to
+#: huge values by a small change at evaluation time. The dataset's normaliser and the model's
+#: buffers use the same floored numbers.
+OBS_STD_FLOOR = 1e-2
+ACT_STD_FLOOR = 1e-3
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -69,9 +91,11 @@ class PolicyConfig:
         batch_size, steps: samples per step and training length in steps.
         loss: ``"l1"`` or ``"mse"``.
         obs_noise: std of Gaussian noise added to the normalised observations in training
-            (a cheap guard against compounding errors; 0 disables).
+            (before the relative features are derived from them; a cheap guard against
+            compounding errors; 0 disables).
         relative: extra input features ``obs[a:a+w] - obs[b:b+w]`` as ``[a, b, w]`` triples
-            (e.g. cube minus gripper position). An MLP on absolute positions has to learn such
+            (e.g. cube minus gripper position), normalised as :func:`relative_features`
+            documents. An MLP on absolute positions has to learn such
             differences to centimetre precision before it can grasp or place; given directly,
             the phase switches of the experts (close when the cube is between the fingers,
             lower when it is over the goal) become thresholds on single inputs.
@@ -116,21 +140,56 @@ class PolicyConfig:
 
 
 def augment_obs(obs: Any, relative: Sequence[Sequence[int]]) -> Any:
-    """``obs [..., D]`` with the ``relative`` differences appended (numpy or torch)."""
+    """``obs [..., D]`` with the raw ``relative`` differences appended (numpy or torch)."""
     if not relative:
         return obs
     parts = [obs] + [obs[..., a : a + w] - obs[..., b : b + w] for a, b, w in relative]
     return torch.cat(parts, -1) if isinstance(obs, torch.Tensor) else np.concatenate(parts, -1)
 
 
+def _relative_index(relative: Sequence[Sequence[int]]) -> tuple:
+    ia = [a + k for a, _, w in relative for k in range(w)]
+    ib = [b + k for _, b, w in relative for k in range(w)]
+    return np.asarray(ia, dtype=np.int64), np.asarray(ib, dtype=np.int64)
+
+
+def relative_features(obs_norm: Any, obs_std: Any, relative: Sequence[Sequence[int]]) -> Any:
+    """The normalised ``relative`` differences from *normalised* observations (numpy or torch).
+
+    With ``z = (x - mean) / std`` (``std`` floored as the dataset's normaliser floors it), the
+    feature of a triple ``[a, b, w]`` is, element by element,
+    ``((x_a - x_b) - (mean_a - mean_b)) / sqrt(std_a**2 + std_b**2)``: the raw difference minus
+    its exact mean (the mean of a difference is the difference of the means), divided by the
+    std it would have if ``x_a`` and ``x_b`` were uncorrelated (the stored statistics hold no
+    covariances; no extra pass over the data). Computed as
+    ``(z_a * std_a - z_b * std_b) / sqrt(std_a**2 + std_b**2)``, which is the same thing without
+    the cancellation of large means. Returns ``[..., sum of w]``.
+    """
+    ia, ib = _relative_index(relative)
+    if isinstance(obs_norm, torch.Tensor):
+        std = torch.as_tensor(obs_std, dtype=obs_norm.dtype, device=obs_norm.device)
+        ta = torch.as_tensor(ia, device=obs_norm.device)
+        tb = torch.as_tensor(ib, device=obs_norm.device)
+        sa, sb = std[ta], std[tb]
+        za, zb = obs_norm.index_select(-1, ta), obs_norm.index_select(-1, tb)
+        return (za * sa - zb * sb) / torch.sqrt(sa * sa + sb * sb)
+    std = np.asarray(obs_std)
+    sa, sb = std[ia], std[ib]
+    z = np.asarray(obs_norm)
+    return (z[..., ia] * sa - z[..., ib] * sb) / np.sqrt(sa * sa + sb * sb)
+
+
 class BCPolicy(nn.Module):
-    """MLP from (observation history, task one-hot) to a normalised action chunk.
+    """MLP from (normalised observation history, task one-hot) to a normalised action chunk.
 
     Args:
         obs_dim, act_dim, num_tasks: sizes of one observation, one action and the task set.
-        config: the :class:`PolicyConfig` (``obs_horizon``, ``chunk``, ``hidden``, ``layers``).
+        config: the :class:`PolicyConfig` (``obs_horizon``, ``chunk``, ``hidden``, ``layers``,
+            ``relative``).
         stats: ``{"obs_mean", "obs_std", "act_mean", "act_std"}`` arrays (from
-            :func:`normalization_stats`); kept as buffers, so they travel in the state dict.
+            :func:`normalization_stats`, stds already floored); kept as buffers, so they travel
+            in the state dict. :meth:`forward` takes inputs the dataset has normalised with
+            them; :meth:`predict` takes raw observations.
     """
 
     def __init__(
@@ -159,21 +218,32 @@ class BCPolicy(nn.Module):
         blocks.append(nn.Linear(width, self.chunk * self.act_dim))
         self.net = nn.Sequential(*blocks)
         stats = stats or {}
-        for key, dim in (("obs", in_dim), ("act", act_dim)):
-            mean = stats.get(f"{key}_mean", np.zeros(dim))
-            std = stats.get(f"{key}_std", np.ones(dim))
-            self.register_buffer(f"{key}_mean", torch.as_tensor(mean, dtype=torch.float32))
-            self.register_buffer(f"{key}_std", torch.as_tensor(std, dtype=torch.float32))
+        for key, dim in (("obs", obs_dim), ("act", act_dim)):
+            mean = np.asarray(stats.get(f"{key}_mean", np.zeros(dim)), dtype=np.float32)
+            std = np.asarray(stats.get(f"{key}_std", np.ones(dim)), dtype=np.float32)
+            if mean.shape != (dim,) or std.shape != (dim,):
+                raise InvalidArgumentError(
+                    f"stats {key}_mean / {key}_std have shapes {mean.shape} / {std.shape}; the "
+                    f"policy needs ({dim},)"
+                )
+            self.register_buffer(f"{key}_mean", torch.as_tensor(mean))
+            self.register_buffer(f"{key}_std", torch.as_tensor(std))
 
     def normalize_obs(self, obs: torch.Tensor) -> torch.Tensor:
-        """Raw ``[..., obs_dim]`` -> augmented (``relative``) and normalised inputs."""
-        return (augment_obs(obs, self.relative) - self.obs_mean) / self.obs_std
+        """Raw ``[..., obs_dim]`` -> normalised, exactly as the dataset's normaliser does."""
+        return (obs - self.obs_mean) / self.obs_std
+
+    def inputs(self, obs_norm: torch.Tensor) -> torch.Tensor:
+        """Normalised ``[..., obs_dim]`` -> with the :func:`relative_features` appended."""
+        if not self.relative:
+            return obs_norm
+        return torch.cat([obs_norm, relative_features(obs_norm, self.obs_std, self.relative)], -1)
 
     def forward(self, obs_norm: torch.Tensor, task_index: torch.Tensor) -> torch.Tensor:
-        """``obs_norm`` [B, H, inputs] (:meth:`normalize_obs`), ``task_index`` [B] -> actions
+        """``obs_norm`` [B, H, obs_dim] (normalised), ``task_index`` [B] -> actions
         [B, chunk, act_dim] (normalised)."""
         onehot = nn.functional.one_hot(task_index.long(), self.num_tasks).to(obs_norm.dtype)
-        x = torch.cat([obs_norm.flatten(1), onehot], dim=1)
+        x = torch.cat([self.inputs(obs_norm).flatten(1), onehot], dim=1)
         return self.net(x).view(-1, self.chunk, self.act_dim)
 
     @torch.inference_mode()
@@ -186,35 +256,66 @@ def normalization_stats(
     store: Store,
     obs_key: str = "observation.state",
     act_key: str = "action",
-    relative: Sequence[Sequence[int]] = (),
 ) -> Dict[str, np.ndarray]:
-    """Per-dimension mean / std of observations (with the ``relative`` differences appended)
-    and actions over every frame of the store.
+    """Per-dimension mean / std (floored) of observations and actions, from ``store.stats``.
 
-    Stds are floored (1e-2 for observations, 1e-3 for actions) so that a dimension that is
-    constant in the data (a fixture that never moves in these demos) is not blown up to huge
-    values by a small change at evaluation time.
+    The statistics are the ones the store's writer computed (over every frame); a store written
+    without them (format version 1, or ``stats=False``) gets them computed here with
+    :func:`tempsample_rs.stats.compute_stats` (one pass over the two features) and a warning.
+    Stds are floored at :data:`OBS_STD_FLOOR` / :data:`ACT_STD_FLOOR`. Returns float32 arrays
+    ``obs_mean``, ``obs_std``, ``act_mean``, ``act_std``.
     """
-    sums: Dict[str, Any] = {}
-    n = store.num_frames
-    step = 1 << 16  # bounded memory for large stores
-    for start in range(0, n, step):
-        idx = np.arange(start, min(n, start + step))
-        batch = store.gather(idx, features=[obs_key, act_key])
-        for key in (obs_key, act_key):
-            x = batch[key].reshape(len(idx), -1).astype(np.float64)
-            if key == obs_key:
-                x = augment_obs(x, relative)
-            s, s2 = sums.get(key, (0.0, 0.0))
-            sums[key] = (s + x.sum(0), s2 + (x * x).sum(0))
+    stats = store.stats
+    if stats is None or not all(k in stats["features"] for k in (obs_key, act_key)):
+        import warnings
+
+        from tempsample_rs.stats import compute_stats
+
+        warnings.warn(
+            f"store {store.path} has no statistics for {obs_key!r} / {act_key!r} (written "
+            "without stats.json); computing them with one pass over the data",
+            stacklevel=2,
+        )
+        stats = compute_stats(store, features=[obs_key, act_key])
     out: Dict[str, np.ndarray] = {}
-    for key, prefix, floor in ((obs_key, "obs", 1e-2), (act_key, "act", 1e-3)):
-        s, s2 = sums[key]
-        mean = s / n
-        std = np.sqrt(np.maximum(s2 / n - mean * mean, 0.0))
+    for key, prefix, floor in ((obs_key, "obs", OBS_STD_FLOOR), (act_key, "act", ACT_STD_FLOOR)):
+        entry = stats["features"][key]
+        try:
+            mean = np.asarray(entry["mean"], dtype=np.float64).reshape(-1)
+            std = np.asarray(entry["std"], dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            mean = std = np.array([np.nan])
+        if not (np.isfinite(mean).all() and np.isfinite(std).all()):
+            raise InvalidArgumentError(
+                f"store {store.path}: statistics of {key!r} are not finite (NaN / inf values); "
+                "cannot normalise it"
+            )
         out[f"{prefix}_mean"] = mean.astype(np.float32)
         out[f"{prefix}_std"] = np.maximum(std, floor).astype(np.float32)
     return out
+
+
+def dataset_normalizer(
+    stats: Mapping[str, np.ndarray],
+    obs_key: str = "observation.state",
+    act_key: str = "action",
+) -> Any:
+    """The :class:`~tempsample_rs.stats.Normalizer` ``train_policy`` hands to the dataset
+    (``normalize=``): ``"mean_std"`` on ``obs_key`` and ``act_key`` with exactly the (floored)
+    numbers of ``stats`` (:func:`normalization_stats`), the ones the model keeps as buffers."""
+    from tempsample_rs.stats import Normalizer
+
+    features: Dict[str, Any] = {}
+    schema: Dict[str, Any] = {}
+    for key, prefix in ((obs_key, "obs"), (act_key, "act")):
+        mean = np.asarray(stats[f"{prefix}_mean"], dtype=np.float64)
+        std = np.asarray(stats[f"{prefix}_std"], dtype=np.float64)
+        # min / max are not used by mean_std; the Normalizer checks their shapes only.
+        features[key] = {"mean": mean, "std": std, "min": mean, "max": mean}
+        schema[key] = {"dtype": "float32", "shape": list(mean.shape)}
+    return Normalizer(
+        {"features": features}, {obs_key: "mean_std", act_key: "mean_std"}, features=schema
+    )
 
 
 class AdamW:
@@ -308,6 +409,12 @@ def load_checkpoint(path: PathLike) -> Dict[str, Any]:
         raise InvalidArgumentError(f"checkpoint {path} does not exist") from None
     except Exception as exc:
         raise TempsampleError(f"cannot read checkpoint {path}: {exc}") from exc
+    if isinstance(ckpt, dict) and ckpt.get("format") in _OLD_FORMATS:
+        raise InvalidArgumentError(
+            f"{path} is a {ckpt['format']!r} policy checkpoint: its model normalised inputs "
+            "itself (and relative features with their own statistics), which this version no "
+            f"longer does; retrain it ({CHECKPOINT_FORMAT!r} expected)"
+        )
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise InvalidArgumentError(
             f"{path} is not a tempsample_rs policy checkpoint (format "
@@ -349,6 +456,10 @@ def train_policy(
 ) -> TrainResult:
     """Train a :class:`BCPolicy` on a store with a task mixture.
 
+    Observations and actions are normalised by the dataset (``normalize=``, mean / std from
+    ``store.stats`` with the floors of :func:`normalization_stats`); the statistics are stored
+    in the model's buffers and the checkpoint, so evaluation normalises identically.
+
     Args:
         store: the store (or its path) with ``observation.state`` and ``action`` features.
         mixture: anything :class:`~tempsample_rs.torch.TemperatureSampledDataset` takes: a
@@ -389,8 +500,15 @@ def train_policy(
         load_checkpoint(ckpt_path) if (resume and ckpt_path and Path(ckpt_path).exists()) else None
     )
 
+    for key in ("observation.state", "action"):
+        if len(store.features[key]["shape"]) != 1:
+            raise InvalidArgumentError(
+                f"{key!r} must be a vector per frame, has shape {store.features[key]['shape']}"
+            )
+
     torch.manual_seed(seed)
-    stats = saved["stats"] if saved else normalization_stats(store, relative=config.relative)
+    # Saved statistics on resume: the dataset's normaliser is then the one the run started with.
+    stats = saved["stats"] if saved else normalization_stats(store)
     model = BCPolicy(obs_dim, act_dim, store.num_tasks, config, stats)
     optim = AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     ds = TemperatureSampledDataset(
@@ -404,6 +522,8 @@ def train_policy(
             "action": list(range(config.chunk)),
         },
         features=["observation.state", "action"],
+        # Batches arrive normalised (vectorised in the gather path) with the model's numbers.
+        normalize=dataset_normalizer(stats),
     )
     noise = torch.Generator().manual_seed(seed + 1)
     losses: List[float] = []
@@ -450,10 +570,10 @@ def train_policy(
         for batch in loader:
             step = int(batch["step"])
             optim.lr = _lr_at(step, config)
-            obs = model.normalize_obs(batch["observation.state"])
+            obs = batch["observation.state"]  # normalised by the dataset
             if config.obs_noise > 0:
                 obs = obs + config.obs_noise * torch.randn(obs.shape, generator=noise)
-            target = (batch["action"] - model.act_mean) / model.act_std
+            target = batch["action"]  # normalised by the dataset
             pred = model(obs, batch["task_index"])
             err = (pred - target).abs() if config.loss == "l1" else (pred - target) ** 2
             mask = (~batch["action_is_pad"]).to(err.dtype).unsqueeze(-1)

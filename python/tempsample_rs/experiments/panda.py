@@ -92,6 +92,10 @@ RELATIVE_FEATURES: Tuple[Tuple[str, str], ...] = (
     ("bin_pos", "tcp_pos"),
 )
 _RUN_FORMAT = "tempsample_rs.experiments.panda.run/1"
+#: Part of every run's cache key: bumped when training changes what a run produces, so runs of
+#: older code are not reused. 2: normalisation by the dataset from ``store.stats`` (checkpoint
+#: format 2) instead of inside the model with statistics of its own pass.
+_TRAINING_VERSION = 2
 
 
 @dataclasses.dataclass
@@ -454,12 +458,18 @@ def ensure_demos(
 
 
 def ensure_store(files: Sequence[str], stores_dir: os.PathLike | str, progress: bool = True) -> str:
-    """A store ingested (``ingest mcap``, default mapping) from ``files``, cached by file list."""
+    """A store ingested (``ingest mcap``, default mapping) from ``files``, cached by file list.
+
+    A cached store without statistics (ingested before the writer computed them) is ingested
+    again: training normalises with ``store.stats``.
+    """
     from tempsample_rs.ingest.mcap import ingest_mcap
+    from tempsample_rs.store import Store
 
     key = _digest([(os.path.basename(f), os.path.getsize(f)) for f in sorted(files)])
     path = Path(stores_dir) / key
-    if not (path / "manifest.json").exists():
+    fresh = (path / "manifest.json").exists() and Store.open(path).has_stats
+    if not fresh:
         summary = ingest_mcap(sorted(files), path, overwrite=True, strict=True, progress=progress)
         if progress:
             print(summary.format().splitlines()[0], file=sys.stderr)
@@ -537,6 +547,7 @@ def run_panda_experiment(
                         "tasks": list(config.tasks),
                         "episodes": config.episodes,
                         "eval_seed": config.eval_seed,
+                        "training": _TRAINING_VERSION,
                     }
                 )
                 stem = run_dir / f"{sampler}_seed{seed}_{key}"
