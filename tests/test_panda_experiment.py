@@ -126,3 +126,28 @@ def _run_expect_error(argv, match):
         args = parser.parse_args(["panda", *argv])
         args.func(args)
     return True
+
+
+def test_remix_sampler_learns_weights_and_reports_them(experiment):
+    root, argv = experiment
+    i = argv.index("--samplers")
+    argv = [*argv[:i], "--samplers", "random,remix", *argv[i + 2 :], "--remix-bins", "8"]
+    assert _experiment(argv) == 0
+    page = (root / "docs" / "panda.md").read_text()
+    assert "| remix | " in page and "### ReMix" in page and "low-resource share" in page
+    assert "--samplers random,remix" in page and "--remix-bins 8" in page
+    records = [
+        json.loads(p.read_text()) for p in (root / "cache" / "runs").glob("remix_seed*.json")
+    ]
+    assert len(records) == 1
+    rec = records[0]
+    weights = rec["remix"]["weights"]
+    assert set(weights) == {"press_button", "open_drawer"}
+    assert sum(weights.values()) == pytest.approx(1.0)
+    assert rec["mixture"].startswith("weights:")
+    files = list((root / "cache" / "runs" / "remix_weights").glob("seed0_*.json"))
+    assert len(files) == 1
+    from tempsample_rs.experiments.remix import load_remix_weights
+
+    w = load_remix_weights(files[0], ["press_button", "open_drawer"])
+    assert w.tolist() == pytest.approx([weights["press_button"], weights["open_drawer"]])

@@ -242,9 +242,12 @@ class BCPolicy(nn.Module):
     def forward(self, obs_norm: torch.Tensor, task_index: torch.Tensor) -> torch.Tensor:
         """``obs_norm`` [B, H, obs_dim] (normalised), ``task_index`` [B] -> actions
         [B, chunk, act_dim] (normalised)."""
+        return self.net(self.net_input(obs_norm, task_index)).view(-1, self.chunk, self.act_dim)
+
+    def net_input(self, obs_norm: torch.Tensor, task_index: torch.Tensor) -> torch.Tensor:
+        """The MLP's input [B, H * inputs + num_tasks]: flattened history and task one-hot."""
         onehot = nn.functional.one_hot(task_index.long(), self.num_tasks).to(obs_norm.dtype)
-        x = torch.cat([self.inputs(obs_norm).flatten(1), onehot], dim=1)
-        return self.net(x).view(-1, self.chunk, self.act_dim)
+        return torch.cat([self.inputs(obs_norm).flatten(1), onehot], dim=1)
 
     @torch.inference_mode()
     def predict(self, obs: torch.Tensor, task_index: torch.Tensor) -> torch.Tensor:
@@ -340,7 +343,7 @@ class AdamW:
         self.m = [torch.zeros_like(p) for p in self.params]
         self.v = [torch.zeros_like(p) for p in self.params]
 
-    def zero_grad(self) -> None:
+    def zero_grad(self, set_to_none: bool = True) -> None:
         for p in self.params:
             p.grad = None
 

@@ -62,6 +62,8 @@ SAMPLERS: Dict[str, str] = {
     "linear_decay": "linear decay tau 5 -> 1",
     "exp_warm": "exponential warming tau 1 -> 5",
     "exp_decay": "exponential decay tau 5 -> 1",
+    "remix": "ReMix (Hejna et al. 2024): fixed task weights learned per seed by group DRO of a "
+    "binned-action proxy against a best-validation reference",
 }
 #: The main comparison; the other schedules are the ablation (the paper's schedule table).
 MAIN_SAMPLERS: Tuple[str, ...] = (
@@ -71,6 +73,7 @@ MAIN_SAMPLERS: Tuple[str, ...] = (
     "unimax",
     "cosine_warm",
     "cosine_decay",
+    "remix",
 )
 ABLATION_SAMPLERS: Tuple[str, ...] = (
     "cosine_warm",
@@ -96,6 +99,8 @@ _RUN_FORMAT = "tempsample_rs.experiments.panda.run/1"
 #: older code are not reused. 2: normalisation by the dataset from ``store.stats`` (checkpoint
 #: format 2) instead of inside the model with statistics of its own pass.
 _TRAINING_VERSION = 2
+#: Part of a ``remix`` run's key: bumped when the ReMix stages change.
+_REMIX_VERSION = 1
 
 
 @dataclasses.dataclass
@@ -115,6 +120,9 @@ class PandaConfig:
             :class:`~tempsample_rs.policy.PolicyConfig` fields.
         relative: give the policy the object-minus-gripper and goal-minus-object differences of
             :data:`RELATIVE_FEATURES` as extra inputs.
+        remix_bins, remix_eta, remix_smoothing, remix_val_fraction, remix_eval_every: the
+            ``remix`` sampler's :class:`~tempsample_rs.experiments.panda_remix.RemixSettings`
+            (its proxies use the policy's settings and ``steps``).
     """
 
     tasks: Tuple[str, ...] = (
@@ -147,6 +155,22 @@ class PandaConfig:
     lr: float = 1e-3
     obs_noise: float = 0.0
     relative: bool = True
+    remix_bins: int = 64
+    remix_eta: float = 0.2
+    remix_smoothing: float = 0.05
+    remix_val_fraction: float = 0.1
+    remix_eval_every: int = 250
+
+    def remix_settings(self) -> Any:
+        from tempsample_rs.experiments.panda_remix import RemixSettings
+
+        return RemixSettings(
+            bins=self.remix_bins,
+            eta=self.remix_eta,
+            smoothing=self.remix_smoothing,
+            val_fraction=self.remix_val_fraction,
+            eval_every=self.remix_eval_every,
+        )
 
     def policy_config(self) -> Any:
         from tempsample_rs.policy import PolicyConfig
@@ -194,14 +218,27 @@ class PandaConfig:
         if self.episodes < 1 or self.demos_high < 1 or self.demos_low < 1:
             raise InvalidArgumentError("episodes and demo counts must be >= 1")
         self.policy_config()
+        if "remix" in self.samplers:
+            self.remix_settings().validate()
         return self
 
 
-def build_mixture(name: str, sizes: Sequence[int], budget: int, unimax_epochs: float) -> Any:
-    """The :class:`~tempsample_rs.TaskMixture` of a sampler over task sizes (frames)."""
+def build_mixture(
+    name: str,
+    sizes: Sequence[int],
+    budget: int,
+    unimax_epochs: float,
+    remix_weights: Optional[Sequence[float]] = None,
+) -> Any:
+    """The :class:`~tempsample_rs.TaskMixture` of a sampler over task sizes (frames);
+    ``remix`` needs its learned ``remix_weights`` (task order of ``sizes``)."""
     from tempsample_rs._core import TaskMixture
 
     sizes = np.asarray(sizes, dtype=np.int64)
+    if name == "remix":
+        if remix_weights is None:
+            raise InvalidArgumentError("sampler 'remix' needs learned remix_weights")
+        return TaskMixture.weights(np.asarray(remix_weights, dtype=np.float64))
     if name == "random":
         return TaskMixture.proportional(sizes)
     if name == "tau5":
@@ -285,10 +322,13 @@ def _run_job(spec: Dict[str, Any]) -> Dict[str, Any]:
     store = Store.open(spec["store"])
     config = PolicyConfig(**spec["policy"])
     sizes = task_sizes(store.episode_lengths, store.episode_tasks, "frames", store.num_tasks)
-    mixture = build_mixture(
-        spec["sampler"], sizes, config.steps * config.batch_size, spec["unimax_epochs"]
-    )
     label = f"{spec['sampler']}/s{spec['seed']}"
+    remix_info, weights = (
+        _remix_stage(spec, store, config) if spec["sampler"] == "remix" else ({}, None)
+    )
+    mixture = build_mixture(
+        spec["sampler"], sizes, config.steps * config.batch_size, spec["unimax_epochs"], weights
+    )
     last = [0]
 
     def on_log(step: int, loss: float) -> None:
@@ -328,11 +368,45 @@ def _run_job(spec: Dict[str, Any]) -> Dict[str, Any]:
         "losses": result.losses,
         "mixture": mixture.describe(),
     }
+    if remix_info:
+        record["remix"] = remix_info
     tmp = spec["record"] + ".tmp"
     with open(tmp, "w") as f:
         json.dump(record, f)
     os.replace(tmp, spec["record"])
     return record
+
+
+def _remix_stage(
+    spec: Mapping[str, Any], store: Any, config: Any
+) -> Tuple[Dict[str, Any], np.ndarray]:
+    """ReMix stages 1-2 for a ``remix`` run (weights file cached beside the run)."""
+    from tempsample_rs.experiments import panda_remix
+    from tempsample_rs.experiments.remix import load_remix_weights
+
+    path = spec["remix_weights"]
+    if not os.path.exists(path):
+        _report(("remix", spec["seed"]))
+        panda_remix.learn_remix_weights(
+            store,
+            config,
+            panda_remix.RemixSettings(**spec["remix"]),
+            spec["seed"],
+            path,
+        )
+    with open(path) as f:
+        doc = json.load(f)
+    weights = load_remix_weights(path, store.task_names)
+    info = {
+        "weights_file": os.path.basename(path),
+        "weights": {n: float(w) for n, w in zip(store.task_names, weights)},
+        "base_alpha": dict(zip(store.task_names, doc["base_alpha"])),
+        "reference_best_step": doc["reference_best_step"],
+        "reference_best_val_loss": doc["reference_best_val_loss"],
+        "reference_seconds": doc["reference_seconds"],
+        "dro_seconds": doc["dro_seconds"],
+    }
+    return info, weights
 
 
 class _Pool:
@@ -531,25 +605,27 @@ def run_panda_experiment(
             f"({time.perf_counter() - t0:.0f} s)"
         )
         policy = dataclasses.asdict(config.policy_config())
+        remix = dataclasses.asdict(config.remix_settings())
         run_dir = cache / "runs"
         run_dir.mkdir(parents=True, exist_ok=True)
         records: List[Dict[str, Any]] = []
         jobs = []
         for sampler in config.samplers:
             for seed in config.seeds:
-                key = _digest(
-                    {
-                        "store": os.path.basename(store_path),
-                        "sampler": sampler,
-                        "seed": seed,
-                        "policy": policy,
-                        "unimax_epochs": config.unimax_epochs if sampler == "unimax" else None,
-                        "tasks": list(config.tasks),
-                        "episodes": config.episodes,
-                        "eval_seed": config.eval_seed,
-                        "training": _TRAINING_VERSION,
-                    }
-                )
+                keyed = {
+                    "store": os.path.basename(store_path),
+                    "sampler": sampler,
+                    "seed": seed,
+                    "policy": policy,
+                    "unimax_epochs": config.unimax_epochs if sampler == "unimax" else None,
+                    "tasks": list(config.tasks),
+                    "episodes": config.episodes,
+                    "eval_seed": config.eval_seed,
+                    "training": _TRAINING_VERSION,
+                }
+                if sampler == "remix":
+                    keyed["remix"] = {"settings": remix, "version": _REMIX_VERSION}
+                key = _digest(keyed)
                 stem = run_dir / f"{sampler}_seed{seed}_{key}"
                 spec = {
                     "store": store_path,
@@ -563,6 +639,8 @@ def run_panda_experiment(
                     "key": key,
                     "checkpoint": str(stem) + ".pt",
                     "record": str(stem) + ".json",
+                    "remix": remix,
+                    "remix_weights": str(run_dir / "remix_weights" / f"seed{seed}_{key}.json"),
                 }
                 if os.path.exists(spec["record"]):
                     with open(spec["record"]) as f:
@@ -585,6 +663,8 @@ def run_panda_experiment(
                 if msg[0] == "train":
                     tbar.update(msg[1])
                     tbar.set_postfix(run=msg[2], loss=f"{msg[3]:.3f}")
+                elif msg[0] == "remix":
+                    tbar.set_postfix(run=f"remix/s{msg[1]}", stage="reference + DRO")
                 elif msg[0] == "eval":
                     ebar.update(msg[1])
                     ebar.set_postfix(run=msg[2], task=msg[3])
@@ -831,8 +911,14 @@ def write_results(
         desc = SAMPLERS[s] + (f", N = {cfg['unimax_epochs']:g}" if s == "unimax" else "")
         lines.append(
             f"- `{s}`: {desc}"
-            + (f"; low-resource share {100 * share:.1f}%" if share is not None else "")
+            + (
+                f"; low-resource share {100 * share:.1f}%"
+                + (" (mean of the learned weights over seeds)" if s == "remix" else "")
+                if share is not None
+                else ""
+            )
         )
+    lines += _remix_section(results)
     lines += [
         "",
         "## Results",
@@ -871,6 +957,64 @@ def write_results(
     return str(page)
 
 
+def _remix_section(results: Mapping[str, Any]) -> List[str]:
+    """The learned ReMix weights per seed (and the base mixture they started from)."""
+    from tempsample_rs.sim.tasks import get_task
+
+    cfg = results["config"]
+    runs = [r for r in results["runs"] if r["sampler"] == "remix" and "remix" in r]
+    if not runs:
+        return []
+    tasks = list(cfg["tasks"])
+    low = [t for t in tasks if not get_task(t).high_resource]
+
+    def row(label: str, w: Mapping[str, float], tail: str) -> str:
+        cells = " | ".join(f"{100 * w[t]:.1f}" for t in tasks)
+        return f"| {label} | {cells} | {100 * sum(w[t] for t in low):.1f} | {tail} |"
+
+    lines = [
+        "",
+        "### ReMix",
+        "",
+        "Per seed, as `tempsample remix panda` does it (`tempsample_rs.experiments.panda_remix`): "
+        f"{100 * cfg['remix_val_fraction']:g}% of each task's episodes held out; a reference proxy "
+        "trained on the rest with the proportional mixture, kept at its best validation loss "
+        f"(checked every {cfg['remix_eval_every']} steps); a fresh proxy trained by group DRO "
+        f"against it (eta {cfg['remix_eta']:g}, smoothing {cfg['remix_smoothing']:g}); the "
+        "running mean of its weights is used as fixed task weights (`TaskMixture.weights`) for "
+        "the ordinary L1 BC policy, trained and evaluated like every other sampler. Proxies: the "
+        f"policy's trunk with a categorical head, {cfg['remix_bins']} bins per action dimension "
+        "over the min-max range of each action dimension, NLL summed over dimensions and "
+        f"averaged over the unpadded chunk steps; {cfg['steps']} steps x batch "
+        f"{cfg['batch_size']} each for the reference and the DRO run.",
+        "",
+        "Learned weights (% of samples per task):",
+        "",
+        "| seed | " + " | ".join(tasks) + " | low-resource share | reference best step "
+        "(val NLL) | reference s | DRO s |",
+        "|" + "---|" * (len(tasks) + 5),
+    ]
+    lines.append(
+        row("base (proportional, training split)", runs[0]["remix"]["base_alpha"], "- | - | -")
+    )
+    for r in runs:
+        x = r["remix"]
+        tail = (
+            f"{x['reference_best_step']} ({x['reference_best_val_loss']:.3f}) | "
+            f"{x['reference_seconds']:.0f} | {x['dro_seconds']:.0f}"
+        )
+        lines.append(row(str(r["seed"]), x["weights"], tail))
+    if len(runs) > 1:
+        mean = {t: float(np.mean([r["remix"]["weights"][t] for r in runs])) for t in tasks}
+        lines.append(row("mean", mean, "- | - | -"))
+    lines.append("")
+    lines.append(
+        "The reference and DRO seconds come on top of the `remix` runs' training time in the "
+        "per-seed table below."
+    )
+    return lines
+
+
 def _first_wall(results: Mapping[str, Any]) -> str:
     first = results.get("training_invocation")
     if not results.get("cached") or not first:
@@ -887,6 +1031,20 @@ def _low_share(results: Mapping[str, Any], sampler: str) -> float:
     from tempsample_rs.store import Store
 
     cfg = results["config"]
+    if sampler == "remix":
+        runs = [r for r in results["runs"] if r["sampler"] == "remix" and "remix" in r]
+        if not runs:
+            return float("nan")
+        return float(
+            np.mean(
+                [
+                    sum(
+                        w for t, w in r["remix"]["weights"].items() if not get_task(t).high_resource
+                    )
+                    for r in runs
+                ]
+            )
+        )
     store = Store.open(results["store"])
     sizes = np.array(
         [int(store.episode_lengths[store.episode_tasks == t].sum()) for t in range(store.num_tasks)]
@@ -1026,8 +1184,43 @@ def add_config_args(p: argparse.ArgumentParser, defaults: PandaConfig) -> None:
         help="no object-minus-gripper difference inputs",
     )
     g.add_argument("--unimax-epochs", type=float, default=defaults.unimax_epochs)
+    _add_remix_args(g, defaults)
     g.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
     g.add_argument("--quiet", action="store_true", help="no progress bars")  # fmt: skip
+
+
+def _add_remix_args(g: Any, defaults: PandaConfig) -> None:
+    g.add_argument(
+        "--remix-bins",
+        type=int,
+        default=defaults.remix_bins,
+        help=f"ReMix proxies: bins per action dimension (default {defaults.remix_bins})",
+    )
+    g.add_argument(
+        "--remix-eta",
+        type=float,
+        default=defaults.remix_eta,
+        help=f"ReMix weight step size (default {defaults.remix_eta:g})",
+    )
+    g.add_argument(
+        "--remix-smoothing",
+        type=float,
+        default=defaults.remix_smoothing,
+        help=f"ReMix smoothing toward the base mixture (default {defaults.remix_smoothing:g})",
+    )
+    g.add_argument(
+        "--remix-val-fraction",
+        type=float,
+        default=defaults.remix_val_fraction,
+        help="ReMix: share of each task's episodes held out for the reference checkpoint "
+        f"(default {defaults.remix_val_fraction:g})",
+    )
+    g.add_argument(
+        "--remix-eval-every",
+        type=int,
+        default=defaults.remix_eval_every,
+        help=f"ReMix: steps between validation losses (default {defaults.remix_eval_every})",
+    )
 
 
 def config_from_args(args: argparse.Namespace) -> PandaConfig:
@@ -1057,6 +1250,11 @@ def config_from_args(args: argparse.Namespace) -> PandaConfig:
         obs_noise=args.obs_noise,
         relative=args.relative,
         unimax_epochs=args.unimax_epochs,
+        remix_bins=args.remix_bins,
+        remix_eta=args.remix_eta,
+        remix_smoothing=args.remix_smoothing,
+        remix_val_fraction=args.remix_val_fraction,
+        remix_eval_every=args.remix_eval_every,
     ).validate()
 
 
@@ -1079,6 +1277,11 @@ def command_line(
         "lr",
         "obs_noise",
         "unimax_epochs",
+        "remix_bins",
+        "remix_eta",
+        "remix_smoothing",
+        "remix_val_fraction",
+        "remix_eval_every",
     }
     for f in dataclasses.fields(PandaConfig):
         value, default = getattr(config, f.name), getattr(defaults, f.name)
@@ -1134,3 +1337,100 @@ def _run_cli(args: argparse.Namespace) -> int:
     print(format_table(results, markdown=False))
     print(f"wrote {page} in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
     return 0
+
+
+def add_remix_parser(subparsers: argparse._SubParsersAction) -> None:
+    """Registers ``panda`` under ``tempsample remix`` (found by ``commands/remix.py``)."""
+    d = PandaConfig()
+    p = subparsers.add_parser(
+        "panda",
+        help="ReMix weights for a BC store (default: the Panda experiment's store)",
+        description="Hold out part of each task's episodes, train the binned-action reference "
+        "proxy (proportional mixture, best validation loss), run the DRO proxy against it and "
+        "write the averaged task weights (tempsample_rs.experiments.panda_remix).",
+    )
+    p.add_argument("--out", required=True, help="weights JSON to write")
+    p.add_argument(
+        "--store",
+        help="store with observation.state and action (default: the Panda experiment's store in "
+        "--cache-dir, recording / ingesting what is missing); the relative inputs assume the "
+        "sim's observation layout, so pass --no-relative for another store",
+    )
+    p.add_argument("--cache-dir", default="runs/panda", help="the Panda experiment's cache")
+    p.add_argument("--seed", type=int, default=0, help="split, init and sample-stream seed")
+    g = p.add_argument_group("setup")
+    g.add_argument("--tasks", default=",".join(d.tasks), help="comma-separated sim tasks")
+    g.add_argument("--demos-high", type=int, default=d.demos_high)
+    g.add_argument("--demos-low", type=int, default=d.demos_low)
+    g.add_argument("--steps", type=int, default=d.steps, help="steps of each proxy run")
+    g.add_argument("--obs-horizon", type=int, default=d.obs_horizon)
+    g.add_argument("--batch-size", type=int, default=d.batch_size)
+    g.add_argument("--hidden", type=int, default=d.hidden)
+    g.add_argument("--layers", type=int, default=d.layers)
+    g.add_argument("--chunk", type=int, default=d.chunk)
+    g.add_argument("--lr", type=float, default=d.lr)
+    g.add_argument("--no-relative", dest="relative", action="store_false")
+    _add_remix_args(g, d)
+    g.add_argument("--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=_run_remix_cli)
+
+
+def _run_remix_cli(args: argparse.Namespace) -> int:
+    import torch
+
+    from tempsample_rs.experiments import panda_remix
+    from tempsample_rs.store import Store
+
+    t0 = time.perf_counter()
+    torch.set_num_threads(1)
+    config = PandaConfig(
+        tasks=tuple(t.strip() for t in args.tasks.split(",") if t.strip()),
+        demos_high=args.demos_high,
+        demos_low=args.demos_low,
+        samplers=("remix",),
+        steps=args.steps,
+        obs_horizon=args.obs_horizon,
+        batch_size=args.batch_size,
+        hidden=args.hidden,
+        layers=args.layers,
+        chunk=args.chunk,
+        execute=min(PandaConfig.execute, args.chunk),
+        lr=args.lr,
+        relative=args.relative,
+        remix_bins=args.remix_bins,
+        remix_eta=args.remix_eta,
+        remix_smoothing=args.remix_smoothing,
+        remix_val_fraction=args.remix_val_fraction,
+        remix_eval_every=args.remix_eval_every,
+    ).validate()
+    if args.store:
+        store_path = args.store
+    else:
+        cache = Path(args.cache_dir)
+        files = ensure_demos(
+            cache / "demos", config.demo_counts(), config.demo_seed, progress=not args.quiet
+        )
+        store_path = ensure_store(files, cache / "stores", progress=not args.quiet)
+    store = Store.open(store_path)
+    log = None if args.quiet else (lambda msg: print(msg, file=sys.stderr, flush=True))
+    doc = panda_remix.learn_remix_weights(
+        store, config.policy_config(), config.remix_settings(), args.seed, args.out, log=log
+    )
+    low = sum(t["weight"] for t in doc["tasks"] if not _is_high_resource(t["name"]))
+    print(
+        f"wrote {args.out}: "
+        + ", ".join(f"{t['name']} {t['weight']:.4f}" for t in doc["tasks"])
+        + f"; low-resource share {low:.3f}"
+        + f" ({time.perf_counter() - t0:.0f} s)",
+        file=sys.stderr,
+    )
+    return 0
+
+
+def _is_high_resource(task: str) -> bool:
+    from tempsample_rs.sim.tasks import get_task
+
+    try:
+        return get_task(task).high_resource
+    except InvalidArgumentError:
+        return True  # not a sim task: not counted as low-resource
