@@ -131,7 +131,16 @@ def _run_expect_error(argv, match):
 def test_remix_sampler_learns_weights_and_reports_them(experiment):
     root, argv = experiment
     i = argv.index("--samplers")
-    argv = [*argv[:i], "--samplers", "random,remix", *argv[i + 2 :], "--remix-bins", "8"]
+    argv = [
+        *argv[:i],
+        "--samplers",
+        "random,remix",
+        *argv[i + 2 :],
+        "--remix-bins",
+        "8",
+        "--remix-steps",
+        "6",
+    ]
     assert _experiment(argv) == 0
     page = (root / "docs" / "panda.md").read_text()
     assert "| remix | " in page and "### ReMix" in page and "low-resource share" in page

@@ -70,7 +70,7 @@ def test_cli_remix_panda_on_a_store_writes_weights_that_train(tmp_path):
     store = build_store(tmp_path / "store")
     out = tmp_path / "w.json"
     rc = main(["remix", "panda", "--store", str(store.path), "--out", str(out), "--no-relative",
-               "--steps", "12", "--batch-size", "8", "--hidden", "16", "--layers", "1",
+               "--remix-steps", "12", "--batch-size", "8", "--hidden", "16", "--layers", "1",
                "--chunk", "4", "--obs-horizon", "2", "--remix-bins", "8",
                "--remix-eval-every", "4", "--remix-val-fraction", "0.2", "--quiet"])  # fmt: skip
     assert rc == 0

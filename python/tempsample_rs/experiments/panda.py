@@ -120,9 +120,10 @@ class PandaConfig:
             :class:`~tempsample_rs.policy.PolicyConfig` fields.
         relative: give the policy the object-minus-gripper and goal-minus-object differences of
             :data:`RELATIVE_FEATURES` as extra inputs.
-        remix_bins, remix_eta, remix_smoothing, remix_val_fraction, remix_eval_every: the
-            ``remix`` sampler's :class:`~tempsample_rs.experiments.panda_remix.RemixSettings`
-            (its proxies use the policy's settings and ``steps``).
+        remix_steps, remix_bins, remix_eta, remix_smoothing, remix_val_fraction,
+            remix_eval_every: the ``remix`` sampler's
+            :class:`~tempsample_rs.experiments.panda_remix.RemixSettings` (its proxies use the
+            policy's settings, with ``remix_steps`` steps each).
     """
 
     tasks: Tuple[str, ...] = (
@@ -155,7 +156,8 @@ class PandaConfig:
     lr: float = 1e-3
     obs_noise: float = 0.0
     relative: bool = True
-    remix_bins: int = 64
+    remix_steps: int = 2000
+    remix_bins: int = 32
     remix_eta: float = 0.2
     remix_smoothing: float = 0.05
     remix_val_fraction: float = 0.1
@@ -165,6 +167,7 @@ class PandaConfig:
         from tempsample_rs.experiments.panda_remix import RemixSettings
 
         return RemixSettings(
+            steps=self.remix_steps,
             bins=self.remix_bins,
             eta=self.remix_eta,
             smoothing=self.remix_smoothing,
@@ -985,8 +988,8 @@ def _remix_section(results: Mapping[str, Any]) -> List[str]:
         "the ordinary L1 BC policy, trained and evaluated like every other sampler. Proxies: the "
         f"policy's trunk with a categorical head, {cfg['remix_bins']} bins per action dimension "
         "over the min-max range of each action dimension, NLL summed over dimensions and "
-        f"averaged over the unpadded chunk steps; {cfg['steps']} steps x batch "
-        f"{cfg['batch_size']} each for the reference and the DRO run.",
+        f"averaged over the unpadded chunk steps; {cfg['remix_steps'] or cfg['steps']} steps x "
+        f"batch {cfg['batch_size']} each for the reference and the DRO run.",
         "",
         "Learned weights (% of samples per task):",
         "",
@@ -1191,6 +1194,13 @@ def add_config_args(p: argparse.ArgumentParser, defaults: PandaConfig) -> None:
 
 def _add_remix_args(g: Any, defaults: PandaConfig) -> None:
     g.add_argument(
+        "--remix-steps",
+        type=int,
+        default=defaults.remix_steps,
+        help="ReMix: steps of the reference and of the DRO proxy run (default "
+        f"{defaults.remix_steps}; 0: --steps)",
+    )
+    g.add_argument(
         "--remix-bins",
         type=int,
         default=defaults.remix_bins,
@@ -1250,6 +1260,7 @@ def config_from_args(args: argparse.Namespace) -> PandaConfig:
         obs_noise=args.obs_noise,
         relative=args.relative,
         unimax_epochs=args.unimax_epochs,
+        remix_steps=args.remix_steps,
         remix_bins=args.remix_bins,
         remix_eta=args.remix_eta,
         remix_smoothing=args.remix_smoothing,
@@ -1277,6 +1288,7 @@ def command_line(
         "lr",
         "obs_noise",
         "unimax_epochs",
+        "remix_steps",
         "remix_bins",
         "remix_eta",
         "remix_smoothing",
@@ -1362,7 +1374,6 @@ def add_remix_parser(subparsers: argparse._SubParsersAction) -> None:
     g.add_argument("--tasks", default=",".join(d.tasks), help="comma-separated sim tasks")
     g.add_argument("--demos-high", type=int, default=d.demos_high)
     g.add_argument("--demos-low", type=int, default=d.demos_low)
-    g.add_argument("--steps", type=int, default=d.steps, help="steps of each proxy run")
     g.add_argument("--obs-horizon", type=int, default=d.obs_horizon)
     g.add_argument("--batch-size", type=int, default=d.batch_size)
     g.add_argument("--hidden", type=int, default=d.hidden)
@@ -1388,7 +1399,6 @@ def _run_remix_cli(args: argparse.Namespace) -> int:
         demos_high=args.demos_high,
         demos_low=args.demos_low,
         samplers=("remix",),
-        steps=args.steps,
         obs_horizon=args.obs_horizon,
         batch_size=args.batch_size,
         hidden=args.hidden,
@@ -1397,6 +1407,7 @@ def _run_remix_cli(args: argparse.Namespace) -> int:
         execute=min(PandaConfig.execute, args.chunk),
         lr=args.lr,
         relative=args.relative,
+        remix_steps=args.remix_steps,
         remix_bins=args.remix_bins,
         remix_eta=args.remix_eta,
         remix_smoothing=args.remix_smoothing,

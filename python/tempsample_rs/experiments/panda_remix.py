@@ -67,6 +67,8 @@ class RemixSettings:
     """ReMix's own settings (the proxies share the BC policy's :class:`PolicyConfig`).
 
     Attributes:
+        steps: optimiser steps of each proxy run (reference and DRO; the learning-rate schedule
+            spans them). 0: the policy's ``steps``.
         bins: bins per action dimension of the proxies' categorical head.
         eta: step size of the exponentiated-gradient weight update (reference default 0.2).
         smoothing: ``c`` in ``alpha = (1 - c) alpha + c alpha0`` (reference default 0.05).
@@ -74,7 +76,8 @@ class RemixSettings:
         eval_every: steps between validation losses of the reference.
     """
 
-    bins: int = 64
+    steps: int = 2000
+    bins: int = 32
     eta: float = 0.2
     smoothing: float = 0.05
     val_fraction: float = 0.1
@@ -91,6 +94,8 @@ class RemixSettings:
             raise InvalidArgumentError(
                 f"ReMix val_fraction must be in (0, 1), got {self.val_fraction!r}"
             )
+        if isinstance(self.steps, bool) or not isinstance(self.steps, int) or self.steps < 0:
+            raise InvalidArgumentError(f"ReMix steps must be an int >= 0, got {self.steps!r}")
         if self.eval_every < 1:
             raise InvalidArgumentError(f"ReMix eval_every must be >= 1, got {self.eval_every}")
         return self
@@ -343,8 +348,10 @@ def learn_remix_weights(
     extra_config: Optional[Mapping[str, Any]] = None,
 ) -> Dict[str, Any]:
     """Stages 1-2 on ``store``; writes the weights file ``out`` and returns its document."""
-    config = config.validate()
     settings = settings.validate()
+    if settings.steps:
+        config = dataclasses.replace(config, steps=settings.steps)
+    config = config.validate()
     t0 = time.perf_counter()
     stats = normalization_stats(store)
     normalizer = proxy_normalizer(store, stats)
