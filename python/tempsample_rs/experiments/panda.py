@@ -998,7 +998,11 @@ def _remix_section(results: Mapping[str, Any]) -> List[str]:
         "|" + "---|" * (len(tasks) + 5),
     ]
     lines.append(
-        row("base (proportional, training split)", runs[0]["remix"]["base_alpha"], "- | - | -")
+        row(
+            f"base (proportional over seed {runs[0]['seed']}'s training split)",
+            runs[0]["remix"]["base_alpha"],
+            "- | - | -",
+        )
     )
     for r in runs:
         x = r["remix"]
