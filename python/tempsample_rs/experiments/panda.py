@@ -123,7 +123,7 @@ class PandaConfig:
         remix_steps, remix_bins, remix_eta, remix_smoothing, remix_val_fraction,
             remix_eval_every: the ``remix`` sampler's
             :class:`~tempsample_rs.experiments.panda_remix.RemixSettings` (its proxies use the
-            policy's settings, with ``remix_steps`` steps each).
+            policy's settings, with ``remix_steps`` steps each; 0: ``steps``).
     """
 
     tasks: Tuple[str, ...] = (
@@ -156,7 +156,7 @@ class PandaConfig:
     lr: float = 1e-3
     obs_noise: float = 0.0
     relative: bool = True
-    remix_steps: int = 2000
+    remix_steps: int = 0
     remix_bins: int = 32
     remix_eta: float = 0.2
     remix_smoothing: float = 0.05

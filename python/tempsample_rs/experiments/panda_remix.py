@@ -76,7 +76,7 @@ class RemixSettings:
         eval_every: steps between validation losses of the reference.
     """
 
-    steps: int = 2000
+    steps: int = 0
     bins: int = 32
     eta: float = 0.2
     smoothing: float = 0.05
