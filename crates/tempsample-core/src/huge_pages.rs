@@ -16,6 +16,35 @@ const HUGE_PAGE: usize = 2 << 20;
 /// rounding up to whole 2 MiB pages would be a large share of it.
 const MIN_BYTES: usize = 8 << 20;
 
+/// A zero-filled `Vec` of `len` elements whose pages the kernel may back with 2 MiB pages when
+/// it is large. For big output arrays: filling fresh memory costs one page fault per 4 KiB page
+/// otherwise (~2 us each in a VM), which can exceed the work of writing the values.
+pub fn zeroed_vec<T: Copy + Default>(len: usize) -> Vec<T> {
+    let mut v: Vec<T> = Vec::with_capacity(len);
+    #[cfg(target_os = "linux")]
+    {
+        let bytes = len * std::mem::size_of::<T>();
+        if bytes >= 2 * HUGE_PAGE {
+            // Advise the 2 MiB-aligned interior before the first touch (the resize below).
+            let start = v.as_ptr() as usize;
+            let first = start.div_ceil(HUGE_PAGE) * HUGE_PAGE;
+            let last = (start + bytes) / HUGE_PAGE * HUGE_PAGE;
+            if last > first {
+                // SAFETY: the range lies inside v's allocation; madvise only sets a hint.
+                unsafe {
+                    libc::madvise(
+                        first as *mut libc::c_void,
+                        last - first,
+                        libc::MADV_HUGEPAGE,
+                    )
+                };
+            }
+        }
+    }
+    v.resize(len, T::default());
+    v
+}
+
 pub struct HugeBuf<T: Copy> {
     ptr: NonNull<T>,
     len: usize,

@@ -11,7 +11,7 @@
 pub mod alias;
 pub mod episodes;
 pub mod error;
-mod huge_pages;
+pub mod huge_pages;
 mod lookup;
 pub mod mixture;
 pub mod parallel;

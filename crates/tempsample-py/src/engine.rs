@@ -7,6 +7,7 @@ use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyTuple};
 use pyo3::BoundObject;
 use tempsample_core::episodes::EpisodeTable;
+use tempsample_core::huge_pages::zeroed_vec;
 use tempsample_core::mixture::Mixture;
 use tempsample_core::partition;
 use tempsample_core::sampler::{self, SampleOut, SamplerConfig};
@@ -366,65 +367,75 @@ impl IndexSampler {
     ) -> PyResult<Bound<'py, PyDict>> {
         let start = non_negative(start, "start")?;
         let count = non_negative(count, "count")? as usize;
-        let arrays: Vec<Bound<'py, PyArray1<i64>>> = match &out {
-            Some(dict) => OUTPUT_NAMES
-                .iter()
-                .map(|name| output_array(dict, name, count))
-                .collect::<PyResult<_>>()?,
-            // SAFETY: uninitialised int64 arrays; sample_into writes every element or fails,
-            // and on failure the arrays are dropped unseen.
-            None => (0..4)
-                .map(|_| unsafe { PyArray1::new(py, count, false) })
-                .collect(),
+        let Some(dict) = out else {
+            // Fresh columns: allocated and filled without the GIL, handed to numpy uncopied.
+            let mut cols: Vec<Vec<i64>> = py
+                .detach(|| {
+                    let mut cols: Vec<Vec<i64>> = (0..4).map(|_| zeroed_vec(count)).collect();
+                    let [t, e, f, i] = &mut cols[..] else {
+                        unreachable!("four columns")
+                    };
+                    self.inner
+                        .sample_into(
+                            start,
+                            SampleOut {
+                                task_index: t,
+                                episode_index: e,
+                                frame_index: f,
+                                index: i,
+                            },
+                        )
+                        .map(|()| cols)
+                })
+                .py()?;
+            let result = PyDict::new(py);
+            for (name, col) in OUTPUT_NAMES.iter().zip(cols.drain(..)) {
+                result.set_item(name, PyArray1::from_vec(py, col))?;
+            }
+            return Ok(result);
         };
-        {
-            // Borrowing the same array twice (one array passed under two keys) fails here.
-            let mut views = Vec::with_capacity(4);
-            for (name, a) in OUTPUT_NAMES.iter().zip(&arrays) {
-                views.push(a.try_readwrite().map_err(|_| {
-                    py_error(
-                        "InvalidArgumentError",
-                        format!("out['{name}'] is borrowed elsewhere or shares memory with another output"),
-                    )
-                })?);
-            }
-            let mut slices = Vec::with_capacity(4);
-            for (name, v) in OUTPUT_NAMES.iter().zip(views.iter_mut()) {
-                slices.push(v.as_slice_mut().map_err(|_| {
-                    py_error(
-                        "InvalidArgumentError",
-                        format!("out['{name}'] is not a contiguous array"),
-                    )
-                })?);
-            }
-            let mut slices = slices.into_iter();
-            let (t, e, f, i) = (
-                slices.next().unwrap(),
-                slices.next().unwrap(),
-                slices.next().unwrap(),
-                slices.next().unwrap(),
-            );
-            py.detach(|| {
-                self.inner.sample_into(
-                    start,
-                    SampleOut {
-                        task_index: t,
-                        episode_index: e,
-                        frame_index: f,
-                        index: i,
-                    },
+        let arrays: Vec<Bound<'py, PyArray1<i64>>> = OUTPUT_NAMES
+            .iter()
+            .map(|name| output_array(&dict, name, count))
+            .collect::<PyResult<_>>()?;
+        // Borrowing the same array twice (one array passed under two keys) fails here.
+        let mut views = Vec::with_capacity(4);
+        for (name, a) in OUTPUT_NAMES.iter().zip(&arrays) {
+            views.push(a.try_readwrite().map_err(|_| {
+                py_error(
+                    "InvalidArgumentError",
+                    format!(
+                        "out['{name}'] is borrowed elsewhere or shares memory with another output"
+                    ),
                 )
-            })
-            .py()?;
+            })?);
         }
-        if let Some(dict) = out {
-            return Ok(dict);
+        let mut slices = Vec::with_capacity(4);
+        for (name, v) in OUTPUT_NAMES.iter().zip(views.iter_mut()) {
+            slices.push(v.as_slice_mut().map_err(|_| {
+                py_error(
+                    "InvalidArgumentError",
+                    format!("out['{name}'] is not a contiguous array"),
+                )
+            })?);
         }
-        let result = PyDict::new(py);
-        for (name, arr) in OUTPUT_NAMES.iter().zip(arrays) {
-            result.set_item(name, arr)?;
-        }
-        Ok(result)
+        let [t, e, f, i] = &mut slices[..] else {
+            unreachable!("four outputs")
+        };
+        py.detach(|| {
+            self.inner.sample_into(
+                start,
+                SampleOut {
+                    task_index: t,
+                    episode_index: e,
+                    frame_index: f,
+                    index: i,
+                },
+            )
+        })
+        .py()?;
+        drop(views);
+        Ok(dict)
     }
 
     /// Task indices only (int64) of samples `start .. start + count`: the cheap part of `sample`.
