@@ -218,6 +218,36 @@ def test_reopen_uses_the_cache(local, server, tmp_path):
     assert b.cache_stats()["downloads"] == 0
 
 
+def test_offline_open_uses_the_cached_copy(local, tmp_path, monkeypatch):
+    server = Server(local.path)
+    url = server.url
+    ids = np.arange(0, local.num_frames, 7)
+    online = ts.Store.open(url, cache_dir=tmp_path)
+    online.gather(ids[: len(ids) // 2])  # only some shards cached
+    cached = set(cached_shards(online))
+    assert cached and len(cached) < len(local.manifest["shards"])
+    server.close()  # the remote is gone from here on
+
+    with pytest.raises(RemoteStoreError, match="no usable cached copy"):
+        ts.Store.open(url, cache_dir=tmp_path / "elsewhere", offline=True)
+    off = ts.Store.open(url, cache_dir=tmp_path, offline=True)
+    assert off.path == online.path and off.num_frames == local.num_frames
+    assert_same(off.gather(ids[: len(ids) // 2]), local.gather(ids[: len(ids) // 2]))
+    with pytest.raises(RemoteStoreError, match="offline .* not in the cache"):
+        off.gather(ids)
+    assert set(cached_shards(off)) == cached  # nothing fetched, nothing broken
+    clone = pickle.loads(pickle.dumps(off))  # workers reopen offline too
+    assert_same(clone.gather(ids[:3]), local.gather(ids[:3]))
+
+    monkeypatch.setenv("TEMPSAMPLE_OFFLINE", "1")
+    assert ts.Store.open(url, cache_dir=tmp_path).path == online.path
+    monkeypatch.delenv("TEMPSAMPLE_OFFLINE")
+    # Online but unreachable: falls back to the cached copy, with a warning.
+    with pytest.warns(UserWarning, match="using the copy of the store in the cache"):
+        fallback = ts.Store.open(url, cache_dir=tmp_path, retries=0)
+    assert_same(fallback.gather(ids[:5]), local.gather(ids[:5]))
+
+
 def test_lru_bound_with_store_four_times_the_cache(local, server, tmp_path):
     sizes = [s["num_bytes"] for s in local.manifest["shards"]]
     budget = sum(sizes) // 4

@@ -34,6 +34,7 @@ import time
 import urllib.error
 import urllib.parse
 import urllib.request
+import warnings
 import weakref
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
@@ -59,6 +60,8 @@ DEFAULT_CACHE_DIR = "~/.cache/tempsample_rs/stores"
 #: Optional files fetched at open if the remote has them (no checksum in the manifest).
 SIDECAR_FILES = ("sources.json", "source_episodes.npy")
 _CACHE_META = ".tempsample-cache"
+# Per URL, the store id this cache directory last opened (for offline opens).
+_LATEST_DIR = ".latest"
 _CHUNK = 1 << 20
 _MAX_SMALL_FILE = 256 << 20
 
@@ -165,6 +168,19 @@ class _FsspecTransport(_Transport):
             raise _Fatal(str(exc)) from None
         size = getattr(f, "size", None)
         return f, (int(size) if isinstance(size, int) else None)
+
+
+class _OfflineTransport(_Transport):
+    """Offline mode: every fetch fails at once, naming the file that is not cached."""
+
+    def __init__(self, url: str) -> None:
+        self.url = url
+
+    def open(self, name: str) -> Tuple[IO[bytes], Optional[int]]:
+        raise _Fatal(
+            "offline (offline=True or TEMPSAMPLE_OFFLINE=1) and this file is not in the cache; "
+            "open the store once online to fetch it"
+        )
 
 
 def _transport(url: str, timeout: float) -> _Transport:
@@ -664,9 +680,16 @@ def open_cache(
     timeout: float = 30.0,
     backoff: float = 0.25,
     prefetch_threads: int = 4,
+    offline: Optional[bool] = None,
 ) -> RemoteCache:
     """Fetches the manifest and the small files of the store at ``url`` into its cache
-    directory and returns the cache (the caller opens the core on ``cache.root``)."""
+    directory and returns the cache (the caller opens the core on ``cache.root``).
+
+    ``offline`` (default: ``$TEMPSAMPLE_OFFLINE`` is ``1``/``true``/``yes``): no network at all;
+    the copy of the store this cache last opened for ``url`` is used, and a shard that is not
+    cached raises :class:`RemoteStoreError`. Online, if the manifest cannot be fetched (no
+    connection, server errors; not a 404) and the cache holds a copy, that copy is opened with
+    a warning, and shard downloads are still attempted."""
     if cache_bytes is not None and (
         isinstance(cache_bytes, bool) or not isinstance(cache_bytes, int) or cache_bytes <= 0
     ):
@@ -675,9 +698,15 @@ def open_cache(
         if isinstance(value, bool) or not isinstance(value, int) or value < 0:
             raise InvalidArgumentError(f"{name} must be an int >= 0, got {value!r}")
     url = url.rstrip("/")
-    transport = _transport(url, float(timeout))
+    if offline is None:
+        offline = os.environ.get("TEMPSAMPLE_OFFLINE", "").strip().lower() in ("1", "true", "yes")
     base = Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()
     base.mkdir(parents=True, exist_ok=True)
+    pointer = base / _LATEST_DIR / f"{hashlib.sha256(url.encode()).hexdigest()[:20]}.json"
+    options = (cache_bytes, retries, backoff, prefetch_threads)
+    if offline:
+        return _open_cached(url, base, pointer, _OfflineTransport(url), options)
+    transport = _transport(url, float(timeout))
 
     # The manifest decides the store id, so it is fetched before anything else.
     probe = RemoteCache(
@@ -687,6 +716,15 @@ def open_cache(
     try:
         _fetch_file(probe, "manifest.json", scratch, None, optional=False)
         manifest_bytes = scratch.read_bytes()
+    except RemoteStoreError as exc:
+        if ": not found (" in str(exc) or not pointer.exists():
+            raise
+        warnings.warn(
+            f"{url}: the manifest could not be fetched ({exc}); using the copy of the store "
+            f"in the cache (shards not cached there are still downloaded when reachable)",
+            stacklevel=3,
+        )
+        return _open_cached(url, base, pointer, transport, options)
     finally:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(scratch)
@@ -719,7 +757,29 @@ def open_cache(
             info = {"url": url, "manifest_sha256": hashlib.sha256(manifest_bytes).hexdigest()}
             _write_atomic(root / _CACHE_META / "source.json", json.dumps(info).encode())
             _write_atomic(root / "manifest.json", manifest_bytes)  # last: marks it complete
+    pointer.parent.mkdir(exist_ok=True)
+    _write_atomic(pointer, json.dumps({"url": url, "store_id": store_id}).encode())
     return cache
+
+
+def _open_cached(
+    url: str, base: Path, pointer: Path, transport: _Transport, options: Tuple[Any, ...]
+) -> RemoteCache:
+    """The cache of the store this cache directory last opened for ``url``, without the
+    network (its manifest and small files are complete: the manifest is written last)."""
+    try:
+        info = json.loads(pointer.read_text())
+        root = base / str(info["store_id"])
+        manifest = json.loads((root / "manifest.json").read_bytes())
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise RemoteStoreError(
+            f"{url}: no usable cached copy under {base} to open without the network ({exc}); "
+            "open the store once online first"
+        ) from None
+    cache_bytes, retries, backoff, prefetch_threads = options
+    return RemoteCache(
+        url, root, manifest, transport, cache_bytes, retries, backoff, prefetch_threads
+    )
 
 
 def _check_name(url: str, name: str) -> None:

@@ -371,6 +371,7 @@ class Store:
         retry_backoff: float = 0.25,
         timeout: float = 30.0,
         prefetch_threads: int = 4,
+        offline: Optional[bool] = None,
     ) -> Store:
         """Opens and checks a store (manifest, episode table, shard sizes and headers).
 
@@ -396,6 +397,10 @@ class Store:
             timeout: Remote stores: seconds an HTTP request may stall.
             prefetch_threads: Remote stores: background download threads (``0``: downloads
                 only in the gathering thread, no prefetch).
+            offline: Remote stores: open the copy this cache last fetched for the URL
+                without any network access; shards not cached raise ``RemoteStoreError``
+                (default: ``$TEMPSAMPLE_OFFLINE`` set to ``1``). Online, an unreachable
+                remote falls back to that copy with a warning.
 
         Raises:
             StoreNotFoundError: no directory or a missing file.
@@ -418,6 +423,7 @@ class Store:
                 timeout=timeout,
                 backoff=retry_backoff,
                 prefetch_threads=prefetch_threads,
+                offline=offline,
             )
             core = _core.StoreCore.open(os.fspath(cache.root), advice, True)
             reopen = {
@@ -428,6 +434,7 @@ class Store:
                 "retry_backoff": retry_backoff,
                 "timeout": timeout,
                 "prefetch_threads": prefetch_threads,
+                "offline": offline,
             }
             return cls(core, advice, cache, **reopen)
         if cache_dir is not None or cache_bytes is not None:
