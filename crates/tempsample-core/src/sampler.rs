@@ -367,42 +367,55 @@ impl IndexSampler {
         // the task's current permutation; permutations and lookups then run in parallel.
         let cursors = self.cursors_at(start)?;
         let task_frames = self.table.task_frames();
-        let tasks = self.table.num_tasks();
-        let mut epoch: Vec<u64> = (0..tasks)
-            .map(|t| cursors[t] / task_frames[t].max(1))
+        // Per task: frames, epoch, position in the epoch, slot of the epoch's permutation.
+        let mut state: Vec<TaskCursor> = cursors
+            .iter()
+            .zip(task_frames)
+            .map(|(&c, &frames)| TaskCursor {
+                frames,
+                epoch: c / frames.max(1),
+                pos: c % frames.max(1),
+                slot: u32::MAX,
+            })
             .collect();
-        let mut pos: Vec<u64> = (0..tasks)
-            .map(|t| cursors[t] % task_frames[t].max(1))
-            .collect();
-        let mut slot_of = vec![u32::MAX; tasks];
         let mut perms: Vec<FeistelPermutation> = Vec::new();
-        let mut end_cursors = cursors.clone();
         // The pass parks (task, permutation slot, position) in the task, episode and frame
         // columns of row i; the parallel pass reads them back before it writes the row.
         self.for_segments(start, end, |lo, hi, table| {
             for g in lo..hi {
                 let t = self.draw_task(table, g);
-                if slot_of[t] == u32::MAX {
-                    let key = self.rng.block(stream::PERMUTATION + t as u64, epoch[t]);
-                    perms.push(FeistelPermutation::new(task_frames[t], key));
-                    slot_of[t] = (perms.len() - 1) as u32;
+                let c = &mut state[t];
+                if c.slot == u32::MAX {
+                    let key = self.rng.block(stream::PERMUTATION + t as u64, c.epoch);
+                    perms.push(FeistelPermutation::new(c.frames, key));
+                    c.slot = (perms.len() - 1) as u32;
                 }
                 let i = (g - start) as usize;
                 // SAFETY: single-threaded here; i < count.
                 unsafe {
                     outs.task.write(i, t as i64);
-                    outs.episode.write(i, slot_of[t] as i64);
-                    outs.frame.write(i, pos[t] as i64);
+                    outs.episode.write(i, c.slot as i64);
+                    outs.frame.write(i, c.pos as i64);
                 }
-                end_cursors[t] += 1;
-                pos[t] += 1;
-                if pos[t] == task_frames[t] {
-                    pos[t] = 0;
-                    epoch[t] += 1;
-                    slot_of[t] = u32::MAX;
+                c.pos += 1;
+                if c.pos == c.frames {
+                    c.pos = 0;
+                    c.epoch += 1;
+                    c.slot = u32::MAX;
                 }
             }
         })?;
+        let end_cursors: Vec<u64> = state
+            .iter()
+            .zip(&cursors)
+            .map(|(c, &begin)| {
+                if c.frames == 0 {
+                    begin
+                } else {
+                    c.epoch * c.frames + c.pos
+                }
+            })
+            .collect();
         self.remember(end, &end_cursors);
         for_each_range(count, PARALLEL_THRESHOLD, |range| {
             let mut lookups = LookupPipeline::new(&self.table, &outs);
@@ -432,6 +445,15 @@ impl IndexSampler {
             + cached
             + self.static_table.as_ref().map_or(0, |t| t.memory_bytes())
     }
+}
+
+/// A task's place in its permutation stream during a sequential pass.
+struct TaskCursor {
+    frames: u64,
+    epoch: u64,
+    pos: u64,
+    /// Index of the epoch's permutation in the pass's list, u32::MAX until first needed.
+    slot: u32,
 }
 
 fn checked_end(start: u64, count: usize) -> Result<u64> {
