@@ -172,48 +172,8 @@ class StoreWriter:
 
     @property
     def path(self) -> Path:
-        """The store directory (for a remote store: its directory in the local cache)."""
+        """The store directory."""
         return Path(self._core.path)
-
-    @property
-    def url(self) -> Optional[str]:
-        """The URL of a remote store; ``None`` for a local one."""
-        return None if self._remote is None else str(self._remote.url)
-
-    @property
-    def is_remote(self) -> bool:
-        """Whether shards come from a URL through the local cache."""
-        return self._remote is not None
-
-    def cache_stats(self) -> Optional[Dict[str, Any]]:
-        """A remote store's cache counters (this process): ``hits``, ``misses``,
-        ``hit_rate``, ``downloads``, ``bytes_downloaded``, ``prefetched``, ``evictions``,
-        ``failed_attempts``, and what the shared cache holds now (``resident_bytes``,
-        ``resident_shards``). ``None`` for a local store."""
-        return None if self._remote is None else self._remote.stats().as_dict()
-
-    def prefetch(self, index: Any) -> int:
-        """Remote stores: starts downloading, in the background, the shards holding the
-        global ids ``index`` (those not cached yet); returns how many shards were queued.
-        Timing only: gathers are the same with or without it. Local stores: returns 0."""
-        if self._remote is None:
-            return 0
-        return int(self._remote.prefetch(self._shards_of(_index_array(index, "index"))))
-
-    def prefetch_shards(self, shards: Iterable[int]) -> int:
-        """Like :meth:`prefetch`, by shard number."""
-        if self._remote is None:
-            return 0
-        return int(self._remote.prefetch(shards))
-
-    def _shards_of(self, idx: np.ndarray) -> List[int]:
-        """Shards holding the valid ids of ``idx`` (invalid ones are the gather's to report)."""
-        n = self.num_frames
-        idx = idx[(idx >= 0) & (idx < n)]
-        if idx.size == 0:
-            return []
-        episodes = np.searchsorted(self._starts, idx, side="right") - 1
-        return np.unique(self._shards[episodes]).tolist()
 
     @property
     def num_episodes(self) -> int:

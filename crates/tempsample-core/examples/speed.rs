@@ -46,28 +46,22 @@ fn main() {
             let task_ns = t.elapsed().as_nanos() as f64 / n as f64;
             let (mut a, mut b, mut c, mut d) =
                 (vec![0i64; n], vec![0i64; n], vec![0i64; n], vec![0i64; n]);
+            let mut fill = || {
+                s.sample_into(
+                    0,
+                    SampleOut {
+                        task_index: &mut a,
+                        episode_index: &mut b,
+                        frame_index: &mut c,
+                        index: &mut d,
+                    },
+                )
+                .unwrap()
+            };
             // Once untimed so the output pages are faulted in: time the draw, not the allocator.
-            s.sample_into(
-                0,
-                SampleOut {
-                    task_index: &mut a,
-                    episode_index: &mut b,
-                    frame_index: &mut c,
-                    index: &mut d,
-                },
-            )
-            .unwrap();
+            fill();
             let t = Instant::now();
-            s.sample_into(
-                0,
-                SampleOut {
-                    task_index: &mut a,
-                    episode_index: &mut b,
-                    frame_index: &mut c,
-                    index: &mut d,
-                },
-            )
-            .unwrap();
+            fill();
             let full_ns = t.elapsed().as_nanos() as f64 / n as f64;
             println!("episodes {episodes} replacement {replacement}: task {task_ns:.1} ns, full {full_ns:.1} ns");
         }
