@@ -37,3 +37,15 @@ def build_store(path, demos=(("pick", 12), ("drawer", 3), ("button", 2)), seed=0
 @pytest.fixture
 def small_store(tmp_path):
     return build_store(tmp_path / "store")
+
+
+@pytest.fixture
+def torch_one_thread():
+    """torch on one thread for the test (tiny models: thread start-up costs more than it saves,
+    and the 2-core CI machine runs other work beside the suite)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

@@ -18,12 +18,7 @@ from tempsample_rs.policy import PolicyConfig, train_policy  # noqa: E402
 TINY = dict(hidden=16, layers=1, batch_size=8, steps=12, chunk=4, execute=2, warmup_steps=2)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 def test_split_keeps_every_task_in_training(tmp_path):

@@ -21,12 +21,7 @@ from tempsample_rs.policy import (  # noqa: E402
 CONFIG = dict(hidden=16, layers=2, batch_size=8, steps=10, chunk=4, execute=2, warmup_steps=2)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 def _params(model):
