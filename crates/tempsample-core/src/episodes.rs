@@ -218,14 +218,6 @@ impl EpisodeTable {
         )
     }
 
-    /// First and last byte of entries `lo..=hi` (prefetch targets: a window may straddle lines).
-    #[inline(always)]
-    pub fn window_ptrs(&self, lo: usize, hi: usize) -> (*const u8, *const u8) {
-        let first = self.entries[lo..].as_ptr() as *const u8;
-        let last = self.entries[hi..].as_ptr() as *const u8;
-        (first, last.wrapping_add(std::mem::size_of::<Entry>() - 1))
-    }
-
     /// Frame `k` of a task whose lookup window is `lo..=hi` -> the entry and the frame within
     /// the episode.
     #[inline(always)]

@@ -21,28 +21,33 @@ const MIN_BYTES: usize = 8 << 20;
 /// otherwise (~2 us each in a VM), which can exceed the work of writing the values.
 pub fn zeroed_vec<T: Copy + Default>(len: usize) -> Vec<T> {
     let mut v: Vec<T> = Vec::with_capacity(len);
-    #[cfg(target_os = "linux")]
-    {
-        let bytes = len * std::mem::size_of::<T>();
-        if bytes >= 2 * HUGE_PAGE {
-            // Advise the 2 MiB-aligned interior before the first touch (the resize below).
-            let start = v.as_ptr() as usize;
-            let first = start.div_ceil(HUGE_PAGE) * HUGE_PAGE;
-            let last = (start + bytes) / HUGE_PAGE * HUGE_PAGE;
-            if last > first {
-                // SAFETY: the range lies inside v's allocation; madvise only sets a hint.
-                unsafe {
-                    libc::madvise(
-                        first as *mut libc::c_void,
-                        last - first,
-                        libc::MADV_HUGEPAGE,
-                    )
-                };
-            }
-        }
+    let bytes = len * std::mem::size_of::<T>();
+    if bytes >= 2 * HUGE_PAGE {
+        // Before the first touch (the resize below).
+        advise_huge(v.as_ptr() as usize, bytes);
     }
     v.resize(len, T::default());
     v
+}
+
+/// Asks for huge pages on the 2 MiB-aligned part of `[start, start + bytes)`, which must lie in
+/// one allocation of the caller's and not be touched yet. Only a hint: failure (THP off, old
+/// kernel, not Linux) leaves ordinary pages.
+fn advise_huge(start: usize, bytes: usize) {
+    let first = start.div_ceil(HUGE_PAGE) * HUGE_PAGE;
+    let last = (start + bytes) / HUGE_PAGE * HUGE_PAGE;
+    #[cfg(target_os = "linux")]
+    if last > first {
+        // SAFETY: the range lies inside the caller's allocation; madvise only sets a hint.
+        unsafe {
+            libc::madvise(
+                first as *mut libc::c_void,
+                last - first,
+                libc::MADV_HUGEPAGE,
+            )
+        };
+    }
+    let _ = (first, last);
 }
 
 pub struct HugeBuf<T: Copy> {
@@ -78,17 +83,8 @@ impl<T: Copy> HugeBuf<T> {
         let Some(ptr) = NonNull::new(raw) else {
             handle_alloc_error(layout)
         };
-        #[cfg(target_os = "linux")]
         if huge {
-            // SAFETY: the range is exactly this fresh allocation; madvise only sets a hint, and
-            // failure (THP off, old kernel) just leaves ordinary pages.
-            unsafe {
-                libc::madvise(
-                    ptr.as_ptr() as *mut libc::c_void,
-                    layout.size(),
-                    libc::MADV_HUGEPAGE,
-                )
-            };
+            advise_huge(ptr.as_ptr() as usize, layout.size());
         }
         // SAFETY: the allocation holds src.len() elements and does not overlap src.
         unsafe { std::ptr::copy_nonoverlapping(src.as_ptr(), ptr.as_ptr(), src.len()) };
