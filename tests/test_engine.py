@@ -184,6 +184,32 @@ def test_stream_is_a_pure_function_of_position():
 
 
 @pytest.mark.parametrize("replacement", [True, False])
+def test_stream_does_not_depend_on_thread_count(monkeypatch, replacement):
+    """Long calls split into per-thread chunks (without replacement each chunk starts from
+    cursors counted ahead): every thread count gives the single-thread stream, and a task epoch
+    that straddles chunk boundaries still visits each frame once."""
+    lengths, tasks = table()
+    m = ts.TaskMixture.temperature(SIZES, ts.Schedule.cosine(1, 5))
+    s = ts.IndexSampler(lengths, tasks, m, 10**6, seed=3, replacement=replacement)
+    results = {}
+    for threads in (1, 2, 3, 8):
+        monkeypatch.setenv("TEMPSAMPLE_NUM_THREADS", str(threads))
+        results[threads] = s.sample(4_321, 300_000)
+    for threads, out in results.items():
+        for key in out:
+            np.testing.assert_array_equal(out[key], results[1][key], err_msg=f"{threads} {key}")
+    if not replacement:
+        # Draws of a task before sample 4321 offset its epochs: take the cursors from the engine.
+        cursors = s.cursors(4_321)
+        for t, n in enumerate(SIZES):
+            seq = results[8]["index"][results[8]["task_index"] == t]
+            skip = (-int(cursors[t])) % int(n)
+            for e in range((len(seq) - skip) // n):
+                epoch = seq[skip + e * n : skip + (e + 1) * n]
+                assert len(np.unique(epoch)) == n, f"task {t} epoch {e}"
+
+
+@pytest.mark.parametrize("replacement", [True, False])
 def test_sample_into_out_arrays(replacement):
     lengths, tasks = table()
     m = ts.TaskMixture.temperature(SIZES, ts.Schedule.cosine(1, 5))
@@ -237,7 +263,7 @@ def test_value_stability():
     assert got_r["index"].tolist() == PINNED_WITH
 
 
-PINNED_WITHOUT = [2060, 466, 2977, 3046, 919, 2987, 1659, 194]
+PINNED_WITHOUT = [1831, 203, 2595, 3005, 1749, 2944, 2188, 55]
 PINNED_WITH = [2808, 1736, 39, 3030, 1356, 16, 1322, 1129]
 
 

@@ -24,6 +24,27 @@ struct Column {
     alias: u32,
 }
 
+/// A borrowed alias table; see [`AliasTable::view`].
+#[derive(Clone, Copy, Debug)]
+pub struct AliasView<'a> {
+    columns: &'a [Column],
+}
+
+impl AliasView<'_> {
+    /// The outcome for one uniform u64 (see [`AliasTable::draw`]).
+    #[inline(always)]
+    pub fn draw(&self, x: u64) -> u32 {
+        let product = (x as u128) * (self.columns.len() as u128);
+        // SAFETY: product >> 64 = floor(x * len / 2^64) < len.
+        let column = unsafe { self.columns.get_unchecked((product >> 64) as usize) };
+        if (product as u64) < column.threshold {
+            column.own
+        } else {
+            column.alias
+        }
+    }
+}
+
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct AliasTable {
     columns: Vec<Column>,
@@ -71,13 +92,14 @@ impl AliasTable {
     /// The outcome for one uniform u64.
     #[inline(always)]
     pub fn draw(&self, x: u64) -> u32 {
-        let product = (x as u128) * (self.columns.len() as u128);
-        // SAFETY-free indexing: product >> 64 < len by construction of the multiply.
-        let column = &self.columns[(product >> 64) as usize];
-        if (product as u64) < column.threshold {
-            column.own
-        } else {
-            column.alias
+        self.view().draw(x)
+    }
+
+    /// The columns as a plain slice, for hot loops that keep it in registers.
+    #[inline(always)]
+    pub fn view(&self) -> AliasView<'_> {
+        AliasView {
+            columns: &self.columns,
         }
     }
 

@@ -32,7 +32,8 @@ pub struct EpisodeTable {
     entries: HugeBuf<Entry>,
     guide_offsets: Vec<usize>,
     guide_shift: Vec<u32>,
-    /// Per task and bucket of 2^shift frames: the entry holding the bucket's first frame.
+    /// Per task and bucket of 2^shift frames: the entry (index into `entries`) holding the
+    /// bucket's first frame; each task's list ends with its last entry.
     guide: HugeBuf<u32>,
 }
 
@@ -130,16 +131,18 @@ impl EpisodeTable {
             let shift = 64 - (mean - 1).leading_zeros();
             guide_shift.push(shift);
             let buckets = ((task_frames[t] - 1) >> shift) + 1;
-            let task_entries = &entries[task_offsets[t]..task_offsets[t + 1]];
+            let base = task_offsets[t];
+            let task_entries = &entries[base..task_offsets[t + 1]];
             let mut j = 0usize;
             for b in 0..buckets {
                 let first_frame = b << shift;
                 while j + 1 < task_entries.len() && task_entries[j + 1].task_offset <= first_frame {
                     j += 1;
                 }
-                guide.push(j as u32);
+                // Indices into the whole table (< u32::MAX episodes): no task base to add later.
+                guide.push((base + j) as u32);
             }
-            guide.push((task_entries.len() - 1) as u32);
+            guide.push((base + task_entries.len() - 1) as u32);
         }
         guide_offsets.push(guide.len());
 
@@ -203,19 +206,10 @@ impl EpisodeTable {
         self.guide_offsets[task] + (k >> self.guide_shift[task]) as usize
     }
 
-    #[inline(always)]
-    pub fn guide_ptr(&self, slot: usize) -> *const u32 {
-        self.guide[slot..].as_ptr()
-    }
-
     /// The entries (`lo..=hi`, indices into the whole table) that may hold a frame of `slot`.
     #[inline(always)]
-    pub fn window(&self, task: usize, slot: usize) -> (usize, usize) {
-        let base = self.task_offsets[task];
-        (
-            base + self.guide[slot] as usize,
-            base + self.guide[slot + 1] as usize,
-        )
+    pub fn window(&self, slot: usize) -> (usize, usize) {
+        (self.guide[slot] as usize, self.guide[slot + 1] as usize)
     }
 
     /// Frame `k` of a task whose lookup window is `lo..=hi` -> the entry and the frame within
@@ -229,34 +223,79 @@ impl EpisodeTable {
         (entry, k - entry.task_offset)
     }
 
-    /// [`guide_slot`](Self::guide_slot) without bounds checks, for the sampler's hot loop.
+    /// The hot path's view of the table: its arrays as plain slices, so a caller's loop keeps
+    /// them in registers (fields behind `&self` are reloaded after every store through a raw
+    /// pointer, which could alias them as far as the compiler knows).
+    #[inline(always)]
+    pub fn view(&self) -> LookupView<'_> {
+        LookupView {
+            guide_offsets: &self.guide_offsets,
+            guide_shift: &self.guide_shift,
+            guide: &self.guide,
+            entries: &self.entries,
+        }
+    }
+
+    /// Frame `k` (< task_frames[task]) of `task` -> (episode, frame within the episode).
+    #[inline]
+    pub fn locate(&self, task: usize, k: u64) -> (u32, u64) {
+        let (lo, hi) = self.window(self.guide_slot(task, k));
+        let (entry, frame) = self.locate_in(lo, hi, k);
+        (entry.episode, frame)
+    }
+
+    /// Bytes held by the index structures.
+    pub fn memory_bytes(&self) -> usize {
+        self.entries.allocated_bytes()
+            + self.guide.allocated_bytes()
+            + (self.task_offsets.len() + self.guide_offsets.len()) * 8
+            + self.num_tasks * 20
+    }
+}
+
+/// Unchecked lookups for the sampler's hot loop; see [`EpisodeTable::view`].
+#[derive(Clone, Copy)]
+pub struct LookupView<'a> {
+    guide_offsets: &'a [usize],
+    guide_shift: &'a [u32],
+    guide: &'a [u32],
+    entries: &'a [Entry],
+}
+
+impl<'a> LookupView<'a> {
+    /// [`EpisodeTable::guide_slot`] without bounds checks.
     ///
     /// # Safety
     /// `task < num_tasks` and `k < task_frames[task]`.
     #[inline(always)]
-    pub unsafe fn guide_slot_unchecked(&self, task: usize, k: u64) -> usize {
-        debug_assert!(task < self.num_tasks && k < self.task_frames[task]);
-        // SAFETY: task < num_tasks per the contract; both arrays have num_tasks entries.
+    pub unsafe fn guide_slot(&self, task: usize, k: u64) -> usize {
+        debug_assert!(task < self.guide_shift.len());
+        // SAFETY: task < num_tasks per the contract; both arrays have num_tasks (+ 1) entries.
         unsafe {
             *self.guide_offsets.get_unchecked(task)
                 + (k >> *self.guide_shift.get_unchecked(task)) as usize
         }
     }
 
-    /// [`window`](Self::window) without bounds checks.
+    /// Address of guide slot `slot` (for prefetching; never dereferenced here).
+    #[inline(always)]
+    pub fn guide_addr(&self, slot: usize) -> *const u32 {
+        self.guide.as_ptr().wrapping_add(slot)
+    }
+
+    /// [`EpisodeTable::window`] without bounds checks.
     ///
     /// # Safety
     /// `slot` comes from `guide_slot(task, k)` with `task < num_tasks` and
     /// `k < task_frames[task]`: then `slot + 1` is inside the task's guide range.
     #[inline(always)]
-    pub unsafe fn window_unchecked(&self, task: usize, slot: usize) -> (usize, usize) {
-        debug_assert!(task < self.num_tasks && slot + 1 < self.guide_offsets[task + 1]);
+    pub unsafe fn window(&self, slot: usize) -> (usize, usize) {
+        debug_assert!(slot + 1 < self.guide.len());
         // SAFETY: per the contract.
         unsafe {
-            let base = *self.task_offsets.get_unchecked(task);
             (
-                base + *self.guide.get_unchecked(slot) as usize,
-                base + *self.guide.get_unchecked(slot + 1) as usize,
+                *self.guide.get_unchecked(slot) as usize,
+                *self.guide.get_unchecked(slot + 1) as usize,
             )
         }
     }
@@ -267,13 +306,12 @@ impl EpisodeTable {
         self.entries.as_ptr().wrapping_add(i)
     }
 
-    /// [`locate_in`](Self::locate_in) without bounds checks.
+    /// [`EpisodeTable::locate_in`] without bounds checks.
     ///
     /// # Safety
-    /// `(lo, hi)` comes from [`window_unchecked`](Self::window_unchecked) for a frame `k` of
-    /// the same task.
+    /// `(lo, hi)` comes from [`window`](Self::window) for a frame `k` of the same task.
     #[inline(always)]
-    pub unsafe fn locate_in_unchecked(&self, lo: usize, hi: usize, k: u64) -> (&Entry, u64) {
+    pub unsafe fn locate_in(&self, lo: usize, hi: usize, k: u64) -> (&'a Entry, u64) {
         debug_assert!(lo <= hi && hi < self.entries.len());
         // The window's first entry starts at or before k; the answer is the last one that does.
         // Windows of up to 3 entries (the common case: buckets are about one mean episode long)
@@ -291,22 +329,6 @@ impl EpisodeTable {
         // SAFETY: lo <= j <= hi.
         let entry = unsafe { self.entries.get_unchecked(j) };
         (entry, k - entry.task_offset)
-    }
-
-    /// Frame `k` (< task_frames[task]) of `task` -> (episode, frame within the episode).
-    #[inline]
-    pub fn locate(&self, task: usize, k: u64) -> (u32, u64) {
-        let (lo, hi) = self.window(task, self.guide_slot(task, k));
-        let (entry, frame) = self.locate_in(lo, hi, k);
-        (entry.episode, frame)
-    }
-
-    /// Bytes held by the index structures.
-    pub fn memory_bytes(&self) -> usize {
-        self.entries.allocated_bytes()
-            + self.guide.allocated_bytes()
-            + (self.task_offsets.len() + self.guide_offsets.len()) * 8
-            + self.num_tasks * 20
     }
 }
 
@@ -371,10 +393,11 @@ mod tests {
             for k in 0..t.task_frames()[task] {
                 // SAFETY: task < num_tasks and k < task_frames[task].
                 let (entry, frame) = unsafe {
-                    let slot = t.guide_slot_unchecked(task, k);
-                    let (lo, hi) = t.window_unchecked(task, slot);
+                    let view = t.view();
+                    let slot = view.guide_slot(task, k);
+                    let (lo, hi) = view.window(slot);
                     widths.insert(hi - lo);
-                    t.locate_in_unchecked(lo, hi, k)
+                    view.locate_in(lo, hi, k)
                 };
                 assert_eq!(
                     (entry.episode, frame),

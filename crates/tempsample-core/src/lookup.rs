@@ -2,19 +2,17 @@
 //!
 //! A lookup reads two places of a table much larger than the L2 cache: the guide slot, then the
 //! episode entries it points to, and the second address depends on the first. Done one sample at
-//! a time, each sample waits for two cache misses in a row. The pipeline keeps a steady number of
-//! samples in flight instead: when sample n arrives its guide slot is prefetched, sample n - D is
-//! given its entry prefetch (its guide slot has arrived by then), and sample n - 2D is resolved
-//! (its entries have arrived). A burst of prefetches per block would leave the first samples
-//! of each block waiting; the steady ring does not.
+//! a time, each sample waits for two cache misses in a row. Rows go through the pipeline in
+//! blocks instead: while block n is drawn (its guide slots prefetched), block n - 1 reads its
+//! guide slots (arrived by now) and prefetches its entries, and block n - 2 is resolved (its
+//! entries have arrived). Each stage is a short loop with no branch on the data, so the draws of
+//! a block overlap in the CPU, and about three blocks of misses are in flight at any time.
 
-use crate::episodes::{Entry, EpisodeTable};
+use crate::episodes::{Entry, EpisodeTable, LookupView};
 use crate::parallel::SharedSlice;
 
-/// Samples between the stages; 2 * DISTANCE misses are in flight.
-const DISTANCE: usize = 16;
-const RING: usize = 64;
-const _: () = assert!(RING.is_power_of_two() && RING > 2 * DISTANCE);
+/// Rows per block: two blocks of work must cover a cache miss to DRAM.
+const BLOCK: usize = 32;
 
 /// The four output columns, written at disjoint positions by the worker threads.
 pub(crate) struct Outputs<'a> {
@@ -24,119 +22,102 @@ pub(crate) struct Outputs<'a> {
     pub index: SharedSlice<'a, i64>,
 }
 
-pub(crate) struct LookupPipeline<'a> {
-    table: &'a EpisodeTable,
-    outs: &'a Outputs<'a>,
-    /// Samples pushed so far; sample m lives in ring slot m % RING.
-    pushed: usize,
-    /// Next sample to get its entry prefetch, and next to resolve.
-    staged: usize,
-    resolved: usize,
-    out: [usize; RING],
-    task: [u32; RING],
-    k: [u64; RING],
-    slot: [usize; RING],
-    /// Entry window of each sample, read from the guide when its slot has arrived.
-    lo: [u32; RING],
-    hi: [u32; RING],
+/// One block's lookups between the stages.
+struct Block {
+    first_row: usize,
+    len: usize,
+    k: [u64; BLOCK],
+    slot: [usize; BLOCK],
+    lo: [u32; BLOCK],
+    hi: [u32; BLOCK],
 }
 
-impl<'a> LookupPipeline<'a> {
-    pub fn new(table: &'a EpisodeTable, outs: &'a Outputs<'a>) -> Self {
-        Self {
-            table,
-            outs,
-            pushed: 0,
-            staged: 0,
-            resolved: 0,
-            out: [0; RING],
-            task: [0; RING],
-            k: [0; RING],
-            slot: [0; RING],
-            lo: [0; RING],
-            hi: [0; RING],
+impl Block {
+    const EMPTY: Block = Block {
+        first_row: 0,
+        len: 0,
+        k: [0; BLOCK],
+        slot: [0; BLOCK],
+        lo: [0; BLOCK],
+        hi: [0; BLOCK],
+    };
+}
+
+/// Fills output rows `rows`: row i is frame `k` of task `t` where `(t, k) = draw(i)`. `draw` is
+/// called exactly once per row, in row order (sequential draws such as cursors rely on it).
+///
+/// # Safety
+/// The rows are in bounds of the outputs and written by no other thread; every `(t, k)` that
+/// `draw` returns has `t < num_tasks` and `k < task_frames[t]`.
+#[inline(always)]
+pub(crate) unsafe fn fill_rows(
+    table: &EpisodeTable,
+    outs: &Outputs<'_>,
+    rows: std::ops::Range<usize>,
+    mut draw: impl FnMut(usize) -> (usize, u64),
+) {
+    let table = table.view();
+    let blocks = rows.len().div_ceil(BLOCK);
+    let mut ring = [Block::EMPTY, Block::EMPTY, Block::EMPTY];
+    for b in 0..blocks + 2 {
+        if b >= 2 {
+            // SAFETY: the block was staged from in-range draws; its rows are ours.
+            unsafe { resolve(&table, outs, &ring[(b - 2) % 3]) };
+        }
+        if b >= 1 && b <= blocks {
+            // SAFETY: the block's slots come from guide_slot_unchecked of in-range draws.
+            unsafe { stage(&table, &mut ring[(b - 1) % 3]) };
+        }
+        if b < blocks {
+            let block = &mut ring[b % 3];
+            block.first_row = rows.start + b * BLOCK;
+            block.len = BLOCK.min(rows.end - block.first_row);
+            for j in 0..block.len.min(BLOCK) {
+                let i = block.first_row + j;
+                let (t, k) = draw(i);
+                // SAFETY: (t, k) in range per the contract; row i is ours.
+                let slot = unsafe {
+                    outs.task.write(i, t as i64);
+                    table.guide_slot(t, k)
+                };
+                prefetch(table.guide_addr(slot));
+                block.k[j] = k;
+                block.slot[j] = slot;
+            }
         }
     }
+}
 
-    /// Queues output row `out` = frame `k` of `task`.
-    ///
-    /// # Safety
-    /// `out` must be in bounds of the outputs and written by no other thread; `task` is a task
-    /// of the table and `k < task_frames[task]`.
-    #[inline(always)]
-    pub unsafe fn push(&mut self, out: usize, task: usize, k: u64) {
-        let r = self.pushed % RING;
-        // SAFETY: task and k are in range per the contract.
-        let slot = unsafe { self.table.guide_slot_unchecked(task, k) };
-        prefetch(self.table.guide_ptr(slot));
-        self.out[r] = out;
-        self.task[r] = task as u32;
-        self.k[r] = k;
-        self.slot[r] = slot;
-        self.pushed += 1;
-        if self.pushed - self.staged > DISTANCE {
-            self.stage();
-        }
-        if self.staged - self.resolved > DISTANCE {
-            // SAFETY: forwarded from the caller's promise for every queued row.
-            unsafe { self.resolve() };
-        }
-    }
-
-    /// Resolves everything queued.
-    ///
-    /// # Safety
-    /// As for [`push`](Self::push).
-    #[inline(always)]
-    pub unsafe fn finish(&mut self) {
-        while self.staged < self.pushed {
-            self.stage();
-        }
-        while self.resolved < self.pushed {
-            // SAFETY: as above.
-            unsafe { self.resolve() };
-        }
-    }
-
-    #[inline(always)]
-    fn stage(&mut self) {
-        let r = self.staged % RING;
-        // SAFETY: slot came from guide_slot_unchecked of this task and an in-range k (push).
-        let (lo, hi) = unsafe {
-            self.table
-                .window_unchecked(self.task[r] as usize, self.slot[r])
-        };
+/// Reads each row's entry window from the guide and prefetches both ends of it.
+#[inline(always)]
+unsafe fn stage(table: &LookupView<'_>, block: &mut Block) {
+    for j in 0..block.len.min(BLOCK) {
+        // SAFETY: per fill_rows, the slot is a guide slot of an in-range (task, k).
+        let (lo, hi) = unsafe { table.window(block.slot[j]) };
         // A window can straddle cache lines: fetch both ends.
-        prefetch(self.table.entry_addr(lo));
+        prefetch(table.entry_addr(lo));
         prefetch(
-            (self.table.entry_addr(hi) as *const u8).wrapping_add(std::mem::size_of::<Entry>() - 1),
+            (table.entry_addr(hi) as *const u8).wrapping_add(std::mem::size_of::<Entry>() - 1),
         );
         // Entry indices fit u32: the table refuses more than u32::MAX episodes.
-        self.lo[r] = lo as u32;
-        self.hi[r] = hi as u32;
-        self.staged += 1;
+        block.lo[j] = lo as u32;
+        block.hi[j] = hi as u32;
     }
+}
 
-    #[inline(always)]
-    unsafe fn resolve(&mut self) {
-        let r = self.resolved % RING;
-        let task = self.task[r] as usize;
-        // SAFETY: the window was computed for this sample's task and k (stage).
-        let (entry, frame) = unsafe {
-            self.table
-                .locate_in_unchecked(self.lo[r] as usize, self.hi[r] as usize, self.k[r])
-        };
-        let i = self.out[r];
-        // SAFETY: the caller of push owns row i.
+#[inline(always)]
+unsafe fn resolve(table: &LookupView<'_>, outs: &Outputs<'_>, block: &Block) {
+    for j in 0..block.len.min(BLOCK) {
+        // SAFETY: the window was computed for this row's k (stage).
+        let (entry, frame) =
+            unsafe { table.locate_in(block.lo[j] as usize, block.hi[j] as usize, block.k[j]) };
+        let i = block.first_row + j;
+        // SAFETY: the caller of fill_rows owns row i.
         unsafe {
-            self.outs.task.write(i, task as i64);
-            self.outs.episode.write(i, entry.episode as i64);
-            self.outs.frame.write(i, frame as i64);
-            self.outs
-                .index
-                .write(i, (entry.global_start + frame) as i64);
+            outs.episode.write(i, entry.episode as i64);
+            outs.frame.write(i, frame as i64);
+            outs.index.write(i, (entry.global_start + frame) as i64);
         }
-        self.resolved += 1;
     }
 }
 
@@ -155,7 +136,8 @@ fn prefetch<T>(ptr: *const T) {
 mod tests {
     use super::*;
 
-    /// Every count around the ring's stage distances resolves each row as `locate` does.
+    /// Every count around the block size resolves each row as `locate` does, with `draw`
+    /// called once per row in row order.
     #[test]
     fn pipeline_matches_direct_lookups() {
         let lengths: Vec<i64> = (0..500).map(|e| 1 + (e * 37 % 23)).collect();
@@ -169,14 +151,28 @@ mod tests {
                 Some(s)
             })
             .collect();
-        for n in [0usize, 1, 15, 16, 17, 33, 63, 64, 65, 200] {
-            let queries: Vec<(usize, u64)> = (0..n)
-                .map(|i| {
-                    let t = i % 3;
-                    (t, (i as u64 * 7919) % table.task_frames()[t])
-                })
-                .collect();
-            let mut cols = [vec![-1i64; n], vec![-1; n], vec![-1; n], vec![-1; n]];
+        let query = |i: usize| {
+            let t = i % 3;
+            (t, (i as u64 * 7919) % table.task_frames()[t])
+        };
+        for (first, n) in [
+            (0usize, 0usize),
+            (0, 1),
+            (3, 31),
+            (0, 32),
+            (5, 33),
+            (0, 95),
+            (7, 200),
+        ] {
+            let rows = first..first + n;
+            let total = first + n + 2;
+            let mut cols = [
+                vec![-1i64; total],
+                vec![-1; total],
+                vec![-1; total],
+                vec![-1; total],
+            ];
+            let mut calls = vec![];
             {
                 let [a, b, c, d] = &mut cols;
                 let outs = Outputs {
@@ -185,16 +181,24 @@ mod tests {
                     frame: SharedSlice::new(c),
                     index: SharedSlice::new(d),
                 };
-                let mut p = LookupPipeline::new(&table, &outs);
-                // Rows pushed in reverse: the pipeline must follow `out`, not push order.
-                for (row, &(t, k)) in queries.iter().enumerate().rev() {
-                    // SAFETY: rows are in bounds and this test is single-threaded.
-                    unsafe { p.push(row, t, k) };
-                }
-                // SAFETY: as above.
-                unsafe { p.finish() };
+                // SAFETY: rows are in bounds, queries in range, and this test is single-threaded.
+                unsafe {
+                    fill_rows(&table, &outs, rows.clone(), |i| {
+                        calls.push(i);
+                        query(i)
+                    })
+                };
             }
-            for (row, &(t, k)) in queries.iter().enumerate() {
+            assert_eq!(calls, rows.clone().collect::<Vec<_>>());
+            for row in 0..total {
+                if !rows.contains(&row) {
+                    assert!(
+                        cols.iter().all(|c| c[row] == -1),
+                        "row {row} outside was written"
+                    );
+                    continue;
+                }
+                let (t, k) = query(row);
                 let (e, f) = table.locate(t, k);
                 assert_eq!(cols[0][row], t as i64);
                 assert_eq!(cols[1][row], e as i64);

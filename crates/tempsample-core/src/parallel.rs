@@ -73,29 +73,51 @@ pub fn for_each_range(
     threshold: usize,
     f: impl Fn(std::ops::Range<usize>) + Sync + Send,
 ) {
+    let chunks = split(n, threshold);
+    for_each_chunk(&chunks, |_, range| f(range));
+}
+
+/// The ranges [`for_each_range`] hands out for `n` items: one range (or none for n = 0) when
+/// the work stays on the calling thread, a few per thread otherwise.
+pub fn split(n: usize, threshold: usize) -> Vec<std::ops::Range<usize>> {
     let threads = default_threads();
-    let pool = if n >= threshold && threads > 1 {
-        pool(threads)
+    if n == 0 {
+        return vec![];
+    }
+    if n < threshold || threads <= 1 {
+        return std::iter::once(0..n).collect();
+    }
+    let chunks = (threads * 4).min((n / (threshold / 4).max(1)).max(1));
+    let chunk = n.div_ceil(chunks);
+    (0..chunks)
+        .map(|c| c * chunk..((c + 1) * chunk).min(n))
+        .filter(|r| !r.is_empty())
+        .collect()
+}
+
+/// Calls `f(c, chunks[c])` for every chunk, in the pool when there is more than one chunk (and
+/// the pool starts), inline otherwise.
+pub fn for_each_chunk(
+    chunks: &[std::ops::Range<usize>],
+    f: impl Fn(usize, std::ops::Range<usize>) + Sync + Send,
+) {
+    let pool = if chunks.len() > 1 {
+        pool(default_threads())
     } else {
         None
     };
     let Some(pool) = pool else {
-        if n > 0 {
-            f(0..n);
+        for (c, range) in chunks.iter().enumerate() {
+            f(c, range.clone());
         }
         return;
     };
     use rayon::prelude::*;
-    let chunks = (threads * 4).min((n / (threshold / 4).max(1)).max(1));
-    let chunk = n.div_ceil(chunks);
     pool.install(|| {
-        (0..chunks).into_par_iter().for_each(|c| {
-            let lo = c * chunk;
-            let hi = ((c + 1) * chunk).min(n);
-            if lo < hi {
-                f(lo..hi);
-            }
-        })
+        chunks
+            .par_iter()
+            .enumerate()
+            .for_each(|(c, range)| f(c, range.clone()))
     });
 }
 

@@ -1,37 +1,50 @@
-//! Keyed pseudo-random permutations of `0..n` in O(1) memory: a balanced Feistel network on the
-//! smallest even number of bits covering n, with cycle-walking back into range (the construction
-//! behind grain's index_shuffle). The domain is < 4n, so a lookup walks fewer than 4 times on
-//! average.
+//! Keyed pseudo-random permutations of `0..n` in O(1) memory: a 4-round Feistel network over the
+//! mixed-radix domain Z_a x Z_b (Black & Rogaway's "FE2", the construction inside NIST FF1), with
+//! cycle-walking back into range.
+//!
+//! a = 2^k with k = floor(bits(n) / 2) and b = ceil(n / a), so a * b - n < a ~ sqrt(n): a lookup
+//! leaves the range with probability below sqrt(2 / n) and the walk's branch is almost always
+//! predicted. A balanced Feistel on an even number of bits (the earlier design, and grain's
+//! index_shuffle) has a domain of up to 4n: about 2 encryptions per lookup on average, each exit
+//! a branch the CPU cannot predict, which cost more than the permutation itself.
 
 const ROUNDS: usize = 4;
 
 #[derive(Clone, Debug)]
 pub struct FeistelPermutation {
     n: u64,
-    half_bits: u32,
-    mask: u64,
+    /// k: the low half of an input is `x mod 2^k`, the high half `x >> k`.
+    shift: u32,
+    /// Moduli of the two halves: a = 2^k, b = ceil(n / a).
+    a: u64,
+    b: u64,
     keys: [u64; ROUNDS],
 }
 
+/// `h * m / 2^64`: maps a well-mixed 64-bit hash onto `0..m`.
 #[inline(always)]
-fn round_function(x: u64, key: u64, half_bits: u32) -> u64 {
-    // The top bits of a product with an odd constant depend on every bit of the (keyed) input:
-    // one multiply per round keeps a lookup near 20 ns while staying a bijection by construction.
-    ((x ^ key)
-        .wrapping_add(key >> 32)
-        .wrapping_mul(0x9E37_79B9_7F4A_7C15))
-        >> (64 - half_bits)
+fn scale(h: u64, m: u64) -> u64 {
+    ((h as u128 * m as u128) >> 64) as u64
+}
+
+#[inline(always)]
+fn round_function(x: u64, key: u64) -> u64 {
+    // The top bits of a product with an odd constant depend on every bit of the (keyed) input;
+    // `scale` reads the top bits. One multiply per round, a bijection by construction anyway.
+    ((x ^ key).wrapping_add(key >> 32)).wrapping_mul(0x9E37_79B9_7F4A_7C15)
 }
 
 impl FeistelPermutation {
     /// A permutation of `0..n` chosen by `key` (128 bits).
     pub fn new(n: u64, key: [u64; 2]) -> Self {
         let bits = if n <= 1 {
-            2
+            0
         } else {
-            (64 - (n - 1).leading_zeros()).max(2)
+            64 - (n - 1).leading_zeros()
         };
-        let half_bits = bits.div_ceil(2);
+        let shift = bits / 2;
+        let a = 1u64 << shift;
+        let b = n.max(1).div_ceil(a);
         let mut keys = [0u64; ROUNDS];
         let mut state = key[0] ^ key[1].rotate_left(32);
         for (i, k) in keys.iter_mut().enumerate() {
@@ -44,35 +57,42 @@ impl FeistelPermutation {
         }
         Self {
             n,
-            half_bits,
-            mask: (1u64 << half_bits) - 1,
+            shift,
+            a,
+            b,
             keys,
         }
     }
 
+    /// One bijection of `0..a*b`. Rounds alternate the modulus: the half updated in round i
+    /// lives in Z_a for even i and in Z_b for odd i, so after 4 rounds `left < a`, `right < b`.
     #[inline(always)]
     fn encrypt(&self, x: u64) -> u64 {
-        let mut left = x >> self.half_bits;
-        let mut right = x & self.mask;
-        for &k in &self.keys {
-            let next = left ^ round_function(right, k, self.half_bits);
+        let mut left = x & (self.a - 1);
+        let mut right = x >> self.shift;
+        for (i, &k) in self.keys.iter().enumerate() {
+            let m = if i % 2 == 0 { self.a } else { self.b };
+            // left < m and the scaled hash < m: one conditional subtraction is the reduction.
+            let mut next = left + scale(round_function(right, k), m);
+            if next >= m {
+                next -= m;
+            }
             left = right;
             right = next;
         }
-        (left << self.half_bits) | right
+        left | (right << self.shift)
     }
 
     /// The image of `position` (< n).
-    #[inline]
+    #[inline(always)]
     pub fn apply(&self, position: u64) -> u64 {
         debug_assert!(position < self.n);
-        let mut x = position;
-        loop {
+        let mut x = self.encrypt(position);
+        // Rare (probability < sqrt(2 / n)): walk the cycle until it re-enters 0..n.
+        while x >= self.n {
             x = self.encrypt(x);
-            if x < self.n {
-                return x;
-            }
         }
+        x
     }
 
     pub fn len(&self) -> u64 {
@@ -82,6 +102,11 @@ impl FeistelPermutation {
     pub fn is_empty(&self) -> bool {
         self.n == 0
     }
+
+    /// Size of the domain the network permutes (a * b >= n; 2^64 at most).
+    pub fn domain(&self) -> u128 {
+        self.a as u128 * self.b as u128
+    }
 }
 
 #[cfg(test)]
@@ -90,7 +115,8 @@ mod tests {
 
     #[test]
     fn is_a_permutation_for_many_sizes() {
-        for n in [1u64, 2, 3, 4, 5, 7, 16, 17, 100, 1000, 4097, 65_537] {
+        let sizes = (1u64..300).chain([1000, 1023, 1024, 1025, 4097, 65_535, 65_537, 1 << 18]);
+        for n in sizes {
             let p = FeistelPermutation::new(n, [n * 31 + 7, 99]);
             let mut seen = vec![false; n as usize];
             for i in 0..n {
@@ -98,6 +124,57 @@ mod tests {
                 assert!(!seen[v], "n={n}: {v} twice");
                 seen[v] = true;
             }
+        }
+    }
+
+    #[test]
+    fn domain_is_tight() {
+        for n in [
+            1u64,
+            2,
+            3,
+            10,
+            100,
+            12_345,
+            1 << 20,
+            (1 << 20) + 1,
+            987_654_321,
+            u64::MAX,
+        ] {
+            let p = FeistelPermutation::new(n, [1, 2]);
+            assert!(p.domain() >= n as u128);
+            let waste = (p.domain() - n as u128) as u64;
+            assert!(waste < p.a, "n={n}: domain {}", p.domain());
+            assert!((waste as f64) <= (2.0 * n as f64).sqrt(), "n={n}");
+        }
+        // Positions near the top of a 64-bit task still map into range.
+        let p = FeistelPermutation::new(u64::MAX, [3, 4]);
+        for x in [0, 1, u64::MAX - 1, u64::MAX / 3] {
+            assert!(p.apply(x) < u64::MAX);
+        }
+    }
+
+    /// The image of a fixed position is uniform over keys (chi-square, 10 cells).
+    #[test]
+    fn images_are_uniform_over_keys() {
+        let n = 1000u64;
+        let keys = 100_000u64;
+        for position in [0u64, 1, 999] {
+            let mut cells = [0f64; 10];
+            for key in 0..keys {
+                let p = FeistelPermutation::new(n, [key, key.wrapping_mul(0x9E37_79B9)]);
+                cells[(p.apply(position) / 100) as usize] += 1.0;
+            }
+            let expected = keys as f64 / 10.0;
+            let chi2: f64 = cells
+                .iter()
+                .map(|c| (c - expected).powi(2) / expected)
+                .sum();
+            // 9 degrees of freedom: P(chi2 > 27.9) = 0.001.
+            assert!(
+                chi2 < 27.9,
+                "position {position}: chi2 {chi2}, cells {cells:?}"
+            );
         }
     }
 

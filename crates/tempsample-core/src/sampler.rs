@@ -7,12 +7,12 @@
 //! the per-task counts c at position g are "cursors", recomputed by replaying task draws (cheap,
 //! parallel) from the nearest checkpoint, so results never depend on what was called before.
 
-use crate::alias::AliasTable;
+use crate::alias::{AliasTable, AliasView};
 use crate::episodes::EpisodeTable;
 use crate::error::{Result, SampleError};
-use crate::lookup::{LookupPipeline, Outputs};
+use crate::lookup::{fill_rows, Outputs};
 use crate::mixture::{Mixture, MixtureKind};
-use crate::parallel::{for_each_range, SharedSlice};
+use crate::parallel::{for_each_chunk, for_each_range, split, SharedSlice};
 use crate::permutation::FeistelPermutation;
 use crate::rng::{below, stream, CounterRng};
 use std::collections::{BTreeMap, HashMap};
@@ -169,32 +169,9 @@ impl IndexSampler {
         Ok(table)
     }
 
-    /// Calls `f(g, table)` for consecutive runs of g in `start..end` sharing one alias table.
-    fn for_segments(
-        &self,
-        start: u64,
-        end: u64,
-        mut f: impl FnMut(u64, u64, &AliasTable),
-    ) -> Result<()> {
-        let mut g = start;
-        while g < end {
-            let segment = g / self.segment_size;
-            let stop = ((segment + 1) * self.segment_size).min(end);
-            let table = self.table_for(segment)?;
-            f(g, stop, &table);
-            g = stop;
-        }
-        Ok(())
-    }
-
     #[inline(always)]
-    fn draw_task(&self, table: &AliasTable, g: u64) -> usize {
+    fn draw_task(&self, table: AliasView<'_>, g: u64) -> usize {
         table.draw(CounterRng::at(self.task_base, g)) as usize
-    }
-
-    #[inline(always)]
-    fn frame_bits(&self, g: u64) -> u64 {
-        CounterRng::at(self.frame_base, g)
     }
 
     /// Task indices of samples `start..start+count` (no frame work).
@@ -203,37 +180,15 @@ impl IndexSampler {
         let tables = self.tables_for_range(start, end)?;
         let shared = SharedSlice::new(out);
         for_each_range(shared.len(), PARALLEL_THRESHOLD, |range| {
-            self.walk_segments(start, range, &tables, |i, g, table| {
+            let first = start + range.start as u64;
+            let mut segments = SegmentTables::new(&tables, start, self.segment_size, first);
+            for i in range {
+                let g = start + i as u64;
                 // SAFETY: each index i belongs to exactly one range.
-                unsafe { shared.write(i, self.draw_task(table, g) as i64) };
-            });
+                unsafe { shared.write(i, self.draw_task(segments.at(g), g) as i64) };
+            }
         });
         Ok(())
-    }
-
-    /// Calls `f(i, g, table)` for output positions `range` (g = start + i) without a division
-    /// per sample: the table changes only at segment boundaries.
-    #[inline(always)]
-    fn walk_segments(
-        &self,
-        start: u64,
-        range: std::ops::Range<usize>,
-        tables: &[Arc<AliasTable>],
-        mut f: impl FnMut(usize, u64, &AliasTable),
-    ) {
-        let first_segment = start / self.segment_size;
-        let mut i = range.start;
-        while i < range.end {
-            let g = start + i as u64;
-            let segment = g / self.segment_size;
-            let stop_g = (segment + 1) * self.segment_size;
-            let stop = range.end.min((stop_g - start) as usize);
-            let table = &tables[(segment - first_segment) as usize];
-            for j in i..stop {
-                f(j, start + j as u64, table);
-            }
-            i = stop;
-        }
     }
 
     fn tables_for_range(&self, start: u64, end: u64) -> Result<Vec<Arc<AliasTable>>> {
@@ -247,30 +202,35 @@ impl IndexSampler {
 
     /// Per-task draw counts over `start..end` (task draws only, in parallel for long ranges).
     pub fn count_tasks(&self, start: u64, end: u64) -> Result<Vec<u64>> {
-        let tasks = self.table.num_tasks();
         let tables = self.tables_for_range(start, end)?;
         let n = end.saturating_sub(start) as usize;
-        let partial: Mutex<Vec<u64>> = Mutex::new(vec![0; tasks]);
+        let partial: Mutex<Vec<u64>> = Mutex::new(vec![0; self.table.num_tasks()]);
         for_each_range(n, PARALLEL_THRESHOLD, |range| {
-            let mut local = vec![0u64; tasks];
             let lo = start + range.start as u64;
-            let hi = start + range.end as u64;
-            let mut g = lo;
-            while g < hi {
-                let segment = g / self.segment_size;
-                let stop = ((segment + 1) * self.segment_size).min(hi);
-                let table = &tables[(segment - start / self.segment_size) as usize];
-                for x in g..stop {
-                    local[self.draw_task(table, x)] += 1;
-                }
-                g = stop;
-            }
+            let local = self.count_run(lo, start + range.end as u64, &tables, start);
             let mut total = partial.lock().unwrap_or_else(|e| e.into_inner());
             for (t, c) in local.into_iter().enumerate() {
                 total[t] += c;
             }
         });
         Ok(partial.into_inner().unwrap_or_else(|e| e.into_inner()))
+    }
+
+    /// Per-task draw counts over `lo..hi` on this thread; `tables` cover the segments from the
+    /// one holding `tables_start` on.
+    fn count_run(
+        &self,
+        lo: u64,
+        hi: u64,
+        tables: &[Arc<AliasTable>],
+        tables_start: u64,
+    ) -> Vec<u64> {
+        let mut counts = vec![0u64; self.table.num_tasks()];
+        let mut segments = SegmentTables::new(tables, tables_start, self.segment_size, lo);
+        for g in lo..hi {
+            counts[self.draw_task(segments.at(g), g)] += 1;
+        }
+        counts
     }
 
     /// Per-task cursors (draws of each task before sample `position`).
@@ -342,96 +302,107 @@ impl IndexSampler {
             ));
         }
         let end = checked_end(start, count)?;
+        if count == 0 {
+            return Ok(());
+        }
         let outs = Outputs {
             task: SharedSlice::new(out.task_index),
             episode: SharedSlice::new(out.episode_index),
             frame: SharedSlice::new(out.frame_index),
             index: SharedSlice::new(out.index),
         };
+        let tables = self.tables_for_range(start, end)?;
         if self.config.replacement {
-            let tables = self.tables_for_range(start, end)?;
             let task_frames = self.table.task_frames();
+            let (task_base, frame_base) = (self.task_base, self.frame_base);
             for_each_range(count, PARALLEL_THRESHOLD, |range| {
-                let mut lookups = LookupPipeline::new(&self.table, &outs);
-                self.walk_segments(start, range, &tables, |i, g, table| {
-                    let task = self.draw_task(table, g);
-                    // SAFETY: row i is in bounds and belongs to this range only.
-                    unsafe { lookups.push(i, task, below(self.frame_bits(g), task_frames[task])) };
-                });
-                // SAFETY: as above.
-                unsafe { lookups.finish() };
+                let first = start + range.start as u64;
+                let mut segments = SegmentTables::new(&tables, start, self.segment_size, first);
+                // SAFETY: the rows of `range` are in bounds and belong to this range only; the
+                // task comes from the alias table (< num_tasks) and `below` keeps k in range.
+                // The closure copies what it reads, so the loop keeps it in registers.
+                unsafe {
+                    fill_rows(&self.table, &outs, range, move |i| {
+                        let g = start + i as u64;
+                        let task = segments.at(g).draw(CounterRng::at(task_base, g)) as usize;
+                        let frames = *task_frames.get_unchecked(task);
+                        (task, below(CounterRng::at(frame_base, g), frames))
+                    })
+                };
             });
             return Ok(());
         }
-        // Without replacement: a sequential pass gives each sample its task and its position in
-        // the task's current permutation; permutations and lookups then run in parallel.
-        let cursors = self.cursors_at(start)?;
+        // Without replacement the rows of a chunk depend on the task cursors at its start.
+        // Chunk c's cursors are those at `start` plus the task counts of chunks 0..c (task draws
+        // only, in parallel); then every chunk draws, permutes and looks up in one pass.
+        let base = self.cursors_at(start)?;
+        let chunks = split(count, PARALLEL_THRESHOLD);
+        let counts: Vec<Mutex<Vec<u64>>> = chunks.iter().map(|_| Mutex::new(vec![])).collect();
+        if chunks.len() > 1 {
+            for_each_chunk(&chunks[..chunks.len() - 1], |c, range| {
+                let lo = start + range.start as u64;
+                let local = self.count_run(lo, start + range.end as u64, &tables, start);
+                *counts[c].lock().unwrap_or_else(|e| e.into_inner()) = local;
+            });
+        }
+        let mut chunk_cursors = vec![base.clone()];
+        for c in &counts[..chunks.len().saturating_sub(1)] {
+            let add = c.lock().unwrap_or_else(|e| e.into_inner());
+            let next = chunk_cursors[chunk_cursors.len() - 1]
+                .iter()
+                .zip(add.iter())
+                .map(|(a, b)| a + b)
+                .collect();
+            chunk_cursors.push(next);
+        }
+        let end_cursors: Mutex<Vec<u64>> = Mutex::new(base.clone());
         let task_frames = self.table.task_frames();
-        // Per task: frames, epoch, position in the epoch, slot of the epoch's permutation.
-        let mut state: Vec<TaskCursor> = cursors
-            .iter()
-            .zip(task_frames)
-            .map(|(&c, &frames)| TaskCursor {
-                frames,
-                epoch: c / frames.max(1),
-                pos: c % frames.max(1),
-                slot: u32::MAX,
-            })
-            .collect();
-        let mut perms: Vec<FeistelPermutation> = Vec::new();
-        // The pass parks (task, permutation slot, position) in the task, episode and frame
-        // columns of row i; the parallel pass reads them back before it writes the row.
-        self.for_segments(start, end, |lo, hi, table| {
-            for g in lo..hi {
-                let t = self.draw_task(table, g);
-                let c = &mut state[t];
-                if c.slot == u32::MAX {
-                    let key = self.rng.block(stream::PERMUTATION + t as u64, c.epoch);
-                    perms.push(FeistelPermutation::new(c.frames, key));
-                    c.slot = (perms.len() - 1) as u32;
-                }
-                let i = (g - start) as usize;
-                // SAFETY: single-threaded here; i < count.
-                unsafe {
-                    outs.task.write(i, t as i64);
-                    outs.episode.write(i, c.slot as i64);
-                    outs.frame.write(i, c.pos as i64);
-                }
-                c.pos += 1;
-                if c.pos == c.frames {
-                    c.pos = 0;
-                    c.epoch += 1;
-                    c.slot = u32::MAX;
-                }
+        for_each_chunk(&chunks, |c, range| {
+            let mut state: Vec<TaskCursor> = chunk_cursors[c]
+                .iter()
+                .zip(task_frames)
+                .map(|(&cursor, &frames)| TaskCursor::new(cursor, frames))
+                .collect();
+            let first = start + range.start as u64;
+            let mut segments = SegmentTables::new(&tables, start, self.segment_size, first);
+            // SAFETY: the rows of `range` are in bounds and belong to this chunk only; the task
+            // comes from the alias table and the permutation keeps k below the task's frames.
+            let task_base = self.task_base;
+            unsafe {
+                fill_rows(&self.table, &outs, range, |i| {
+                    let g = start + i as u64;
+                    let task = segments.at(g).draw(CounterRng::at(task_base, g)) as usize;
+                    (task, self.next_frame(state.get_unchecked_mut(task), task))
+                })
+            };
+            if c == chunks.len() - 1 {
+                *end_cursors.lock().unwrap_or_else(|e| e.into_inner()) =
+                    state.iter().map(TaskCursor::cursor).collect();
             }
-        })?;
-        let end_cursors: Vec<u64> = state
-            .iter()
-            .zip(&cursors)
-            .map(|(c, &begin)| {
-                if c.frames == 0 {
-                    begin
-                } else {
-                    c.epoch * c.frames + c.pos
-                }
-            })
-            .collect();
-        self.remember(end, &end_cursors);
-        for_each_range(count, PARALLEL_THRESHOLD, |range| {
-            let mut lookups = LookupPipeline::new(&self.table, &outs);
-            for i in range {
-                // SAFETY: row i is in bounds and belongs to this range only.
-                unsafe {
-                    let task = outs.task.read(i) as usize;
-                    let slot = outs.episode.read(i) as usize;
-                    let p = outs.frame.read(i) as u64;
-                    lookups.push(i, task, perms[slot].apply(p));
-                }
-            }
-            // SAFETY: as above.
-            unsafe { lookups.finish() };
         });
+        self.remember(
+            end,
+            &end_cursors.into_inner().unwrap_or_else(|e| e.into_inner()),
+        );
         Ok(())
+    }
+
+    /// The frame of `task` at its cursor, advancing the cursor (a new permutation per epoch).
+    #[inline(always)]
+    fn next_frame(&self, c: &mut TaskCursor, task: usize) -> u64 {
+        if c.perm.is_none() {
+            let key = self.rng.block(stream::PERMUTATION + task as u64, c.epoch);
+            c.perm = Some(FeistelPermutation::new(c.frames, key));
+        }
+        // Set just above; the cold branch keeps the check out of the way.
+        let k = c.perm.as_ref().map_or(0, |p| p.apply(c.pos));
+        c.pos += 1;
+        if c.pos == c.frames {
+            c.pos = 0;
+            c.epoch += 1;
+            c.perm = None;
+        }
+        k
     }
 
     /// Index memory in bytes (episode table + cached alias tables).
@@ -447,13 +418,68 @@ impl IndexSampler {
     }
 }
 
-/// A task's place in its permutation stream during a sequential pass.
+/// A task's place in its permutation stream during a pass.
 struct TaskCursor {
     frames: u64,
     epoch: u64,
+    /// Position within the epoch (< frames).
     pos: u64,
-    /// Index of the epoch's permutation in the pass's list, u32::MAX until first needed.
-    slot: u32,
+    /// The epoch's permutation, built when the task is first drawn in the epoch.
+    perm: Option<FeistelPermutation>,
+}
+
+impl TaskCursor {
+    fn new(cursor: u64, frames: u64) -> Self {
+        Self {
+            frames,
+            epoch: cursor / frames.max(1),
+            pos: cursor % frames.max(1),
+            perm: None,
+        }
+    }
+
+    /// Draws of the task so far.
+    fn cursor(&self) -> u64 {
+        self.epoch * self.frames + self.pos
+    }
+}
+
+/// The alias table of each sample, for samples visited one by one in increasing order: the
+/// table changes only at segment boundaries, so a visit costs one comparison, not a division.
+struct SegmentTables<'a> {
+    tables: &'a [Arc<AliasTable>],
+    segment_size: u64,
+    current: usize,
+    view: AliasView<'a>,
+    /// First sample past the current table's segment.
+    limit: u64,
+}
+
+impl<'a> SegmentTables<'a> {
+    /// `tables` hold the segments from the one of sample `tables_start` on; visits start at `g`.
+    fn new(tables: &'a [Arc<AliasTable>], tables_start: u64, segment_size: u64, g: u64) -> Self {
+        let segment = g / segment_size;
+        let current = (segment - tables_start / segment_size) as usize;
+        Self {
+            tables,
+            segment_size,
+            current,
+            view: tables[current.min(tables.len().saturating_sub(1))].view(),
+            limit: (segment + 1).saturating_mul(segment_size),
+        }
+    }
+
+    /// The table of sample `g`, one past the previous visit (or the first).
+    #[inline(always)]
+    fn at(&mut self, g: u64) -> AliasView<'a> {
+        debug_assert!(g < self.limit.saturating_add(1));
+        if g >= self.limit {
+            self.current += 1;
+            self.limit = self.limit.saturating_add(self.segment_size);
+            self.view = self.tables[self.current].view();
+        }
+        self.view
+    }
 }
 
 fn checked_end(start: u64, count: usize) -> Result<u64> {
@@ -471,7 +497,8 @@ fn fingerprint(
     segment_size: u64,
 ) -> String {
     let mut h = Xxh3::new();
-    h.update(b"tempsample-sampler/1");
+    // /2: mixed-radix Feistel permutation (the without-replacement order changed).
+    h.update(b"tempsample-sampler/2");
     for w in table.episode_lengths() {
         h.update(&w.to_le_bytes());
     }

@@ -216,7 +216,8 @@ fn checkpoints_are_validated_and_used() {
     assert!(fresh.insert_checkpoint(5000, vec![5000]).is_err());
 }
 
-/// Pinned outputs: a refactor that changes any experiment's data order fails here.
+/// Pinned outputs: a refactor that changes any experiment's data order fails here. Changed once,
+/// on purpose, with the sampler format /2 (the mixed-radix permutation).
 #[test]
 fn value_stability() {
     let sizes = [3000.0, 50.0, 50.0];
@@ -226,7 +227,7 @@ fn value_stability() {
     let with = draw(&sampler(m, 1000, true, 0), 0, 8).index;
     assert_eq!(
         without,
-        vec![2060, 466, 2977, 3046, 919, 2987, 1659, 194],
+        vec![1831, 203, 2595, 3005, 1749, 2944, 2188, 55],
         "without"
     );
     assert_eq!(
