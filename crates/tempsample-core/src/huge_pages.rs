@@ -16,17 +16,20 @@ const HUGE_PAGE: usize = 2 << 20;
 /// rounding up to whole 2 MiB pages would be a large share of it.
 const MIN_BYTES: usize = 8 << 20;
 
-/// A zero-filled `Vec` of `len` elements whose pages the kernel may back with 2 MiB pages when
-/// it is large. For big output arrays: filling fresh memory costs one page fault per 4 KiB page
-/// otherwise (~2 us each in a VM), which can exceed the work of writing the values.
-pub fn zeroed_vec<T: Copy + Default>(len: usize) -> Vec<T> {
-    let mut v: Vec<T> = Vec::with_capacity(len);
-    let bytes = len * std::mem::size_of::<T>();
+/// A zero-filled `Vec<i64>` of `len` elements whose pages the kernel may back with 2 MiB pages
+/// when it is large. For big output arrays: filling fresh memory costs one page fault per 4 KiB
+/// page otherwise (~2 us each in a VM), which can exceed the work of writing the values.
+///
+/// The memory comes from `calloc` (what `vec![0; n]` uses): a fresh mapping for large sizes,
+/// zero without being written, so the caller's fill is its first touch. A `resize` would write
+/// every byte once more before the caller does.
+pub fn zeroed_vec(len: usize) -> Vec<i64> {
+    let v = vec![0i64; len];
+    let bytes = len * std::mem::size_of::<i64>();
     if bytes >= 2 * HUGE_PAGE {
-        // Before the first touch (the resize below).
+        // Before the first touch (fresh calloc'd mappings are not written by calloc).
         advise_huge(v.as_ptr() as usize, bytes);
     }
-    v.resize(len, T::default());
     v
 }
 

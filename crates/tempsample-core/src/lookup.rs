@@ -22,10 +22,27 @@ pub(crate) struct Outputs<'a> {
     pub index: SharedSlice<'a, i64>,
 }
 
-/// One block's lookups between the stages.
+/// Where the rows come from. Two steps, so that a block's permutations run as one loop of
+/// independent items (the CPU overlaps their long multiply chains) after the sequential part.
+pub(crate) trait RowSource {
+    /// Row i's task and a pending value for [`frame`](Self::frame); called exactly once per
+    /// row, in row order (cursors rely on it).
+    fn draw(&mut self, i: usize) -> (usize, u64, u32);
+    /// The frame (of the task) that a pending value stands for. Called for a block's rows
+    /// after `draw` has been called for all of them, before the next block is drawn.
+    fn frame(&self, task: usize, value: u64, tag: u32) -> u64;
+    /// Called before each block's draws: pending values of earlier blocks are all resolved.
+    #[inline(always)]
+    fn begin_block(&mut self) {}
+}
+
+/// One block's rows between the stages.
 struct Block {
     first_row: usize,
     len: usize,
+    task: [u32; BLOCK],
+    tag: [u32; BLOCK],
+    /// The pending value, then the row's key (see `Entry::key`).
     k: [u64; BLOCK],
     slot: [usize; BLOCK],
     lo: [u32; BLOCK],
@@ -36,6 +53,8 @@ impl Block {
     const EMPTY: Block = Block {
         first_row: 0,
         len: 0,
+        task: [0; BLOCK],
+        tag: [0; BLOCK],
         k: [0; BLOCK],
         slot: [0; BLOCK],
         lo: [0; BLOCK],
@@ -43,18 +62,17 @@ impl Block {
     };
 }
 
-/// Fills output rows `rows`: row i is frame `k` of task `t` where `(t, k) = draw(i)`. `draw` is
-/// called exactly once per row, in row order (sequential draws such as cursors rely on it).
+/// Fills output rows `rows` with the rows `source` draws.
 ///
 /// # Safety
-/// The rows are in bounds of the outputs and written by no other thread; every `(t, k)` that
-/// `draw` returns has `t < num_tasks` and `k < task_frames[t]`.
+/// The rows are in bounds of the outputs and written by no other thread; every task `source`
+/// draws is `< num_tasks` and every frame it returns is `< task_frames[task]`.
 #[inline(always)]
 pub(crate) unsafe fn fill_rows(
     table: &EpisodeTable,
     outs: &Outputs<'_>,
     rows: std::ops::Range<usize>,
-    mut draw: impl FnMut(usize) -> (usize, u64),
+    source: &mut impl RowSource,
 ) {
     let table = table.view();
     let blocks = rows.len().div_ceil(BLOCK);
@@ -65,23 +83,30 @@ pub(crate) unsafe fn fill_rows(
             unsafe { resolve(&table, outs, &ring[(b - 2) % 3]) };
         }
         if b >= 1 && b <= blocks {
-            // SAFETY: the block's slots come from guide_slot_unchecked of in-range draws.
+            // SAFETY: the block's slots come from guide_slot of in-range draws.
             unsafe { stage(&table, &mut ring[(b - 1) % 3]) };
         }
         if b < blocks {
             let block = &mut ring[b % 3];
             block.first_row = rows.start + b * BLOCK;
             block.len = BLOCK.min(rows.end - block.first_row);
+            source.begin_block();
             for j in 0..block.len.min(BLOCK) {
                 let i = block.first_row + j;
-                let (t, k) = draw(i);
-                // SAFETY: (t, k) in range per the contract; row i is ours.
-                let slot = unsafe {
-                    outs.task.write(i, t as i64);
-                    table.guide_slot(t, k)
-                };
+                let (t, value, tag) = source.draw(i);
+                // SAFETY: row i is ours.
+                unsafe { outs.task.write(i, t as i64) };
+                block.task[j] = t as u32;
+                block.k[j] = value;
+                block.tag[j] = tag;
+            }
+            for j in 0..block.len.min(BLOCK) {
+                let t = block.task[j] as usize;
+                let k = source.frame(t, block.k[j], block.tag[j]);
+                // SAFETY: (t, k) in range per the contract.
+                let (slot, key) = unsafe { (table.guide_slot(t, k), table.key(t, k)) };
                 prefetch(table.guide_addr(slot));
-                block.k[j] = k;
+                block.k[j] = key;
                 block.slot[j] = slot;
             }
         }
@@ -94,8 +119,9 @@ unsafe fn stage(table: &LookupView<'_>, block: &mut Block) {
     for j in 0..block.len.min(BLOCK) {
         // SAFETY: per fill_rows, the slot is a guide slot of an in-range (task, k).
         let (lo, hi) = unsafe { table.window(block.slot[j]) };
-        // A window can straddle cache lines: fetch both ends.
-        prefetch(table.entry_addr(lo));
+        // Entries hi - 1 and hi are what a window of up to 3 reads (see locate_in); they can
+        // straddle cache lines: fetch both ends.
+        prefetch(table.entry_addr(hi.saturating_sub(1)));
         prefetch(
             (table.entry_addr(hi) as *const u8).wrapping_add(std::mem::size_of::<Entry>() - 1),
         );
@@ -108,7 +134,7 @@ unsafe fn stage(table: &LookupView<'_>, block: &mut Block) {
 #[inline(always)]
 unsafe fn resolve(table: &LookupView<'_>, outs: &Outputs<'_>, block: &Block) {
     for j in 0..block.len.min(BLOCK) {
-        // SAFETY: the window was computed for this row's k (stage).
+        // SAFETY: the window was computed for this row's key (stage).
         let (entry, frame) =
             unsafe { table.locate_in(block.lo[j] as usize, block.hi[j] as usize, block.k[j]) };
         let i = block.first_row + j;
@@ -181,13 +207,27 @@ mod tests {
                     frame: SharedSlice::new(c),
                     index: SharedSlice::new(d),
                 };
-                // SAFETY: rows are in bounds, queries in range, and this test is single-threaded.
-                unsafe {
-                    fill_rows(&table, &outs, rows.clone(), |i| {
-                        calls.push(i);
-                        query(i)
-                    })
+                struct Queries<'a, F: Fn(usize) -> (usize, u64)> {
+                    query: F,
+                    calls: &'a mut Vec<usize>,
+                }
+                impl<F: Fn(usize) -> (usize, u64)> RowSource for Queries<'_, F> {
+                    fn draw(&mut self, i: usize) -> (usize, u64, u32) {
+                        self.calls.push(i);
+                        let (t, k) = (self.query)(i);
+                        // The frame is handed over in two halves to check both pass through.
+                        (t, k >> 3, (k & 7) as u32)
+                    }
+                    fn frame(&self, _task: usize, value: u64, tag: u32) -> u64 {
+                        (value << 3) | tag as u64
+                    }
+                }
+                let mut source = Queries {
+                    query,
+                    calls: &mut calls,
                 };
+                // SAFETY: rows are in bounds, queries in range, and this test is single-threaded.
+                unsafe { fill_rows(&table, &outs, rows.clone(), &mut source) };
             }
             assert_eq!(calls, rows.clone().collect::<Vec<_>>());
             for row in 0..total {

@@ -71,12 +71,20 @@ impl FeistelPermutation {
         let mut left = x & (self.a - 1);
         let mut right = x >> self.shift;
         for (i, &k) in self.keys.iter().enumerate() {
-            let m = if i % 2 == 0 { self.a } else { self.b };
-            // left < m and the scaled hash < m: one conditional subtraction is the reduction.
-            let mut next = left + scale(round_function(right, k), m);
-            if next >= m {
-                next -= m;
-            }
+            let h = round_function(right, k);
+            let next = if i % 2 == 0 {
+                // Z_a with a = 2^shift: scale(h, a) is h's top `shift` bits (two shifts so that
+                // shift = 0 gives 0) and the reduction is a mask. Same values, shorter chain.
+                (left + ((h >> 1) >> (63 - self.shift))) & (self.a - 1)
+            } else {
+                // left < b and the scaled hash < b: one conditional subtraction reduces.
+                let next = left + scale(h, self.b);
+                if next >= self.b {
+                    next - self.b
+                } else {
+                    next
+                }
+            };
             left = right;
             right = next;
         }

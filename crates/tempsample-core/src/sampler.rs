@@ -10,7 +10,7 @@
 use crate::alias::{AliasTable, AliasView};
 use crate::episodes::EpisodeTable;
 use crate::error::{Result, SampleError};
-use crate::lookup::{fill_rows, Outputs};
+use crate::lookup::{fill_rows, Outputs, RowSource};
 use crate::mixture::{Mixture, MixtureKind};
 use crate::parallel::{for_each_chunk, for_each_range, split, SharedSlice};
 use crate::permutation::FeistelPermutation;
@@ -317,18 +317,17 @@ impl IndexSampler {
             let (task_base, frame_base) = (self.task_base, self.frame_base);
             for_each_range(count, PARALLEL_THRESHOLD, |range| {
                 let first = start + range.start as u64;
-                let mut segments = SegmentTables::new(&tables, start, self.segment_size, first);
-                // SAFETY: the rows of `range` are in bounds and belong to this range only; the
-                // task comes from the alias table (< num_tasks) and `below` keeps k in range.
-                // The closure copies what it reads, so the loop keeps it in registers.
-                unsafe {
-                    fill_rows(&self.table, &outs, range, move |i| {
-                        let g = start + i as u64;
-                        let task = segments.at(g).draw(CounterRng::at(task_base, g)) as usize;
-                        let frames = *task_frames.get_unchecked(task);
-                        (task, below(CounterRng::at(frame_base, g), frames))
-                    })
+                let segments = SegmentTables::new(&tables, start, self.segment_size, first);
+                let mut source = UniformFrames {
+                    segments,
+                    start,
+                    task_base,
+                    frame_base,
+                    task_frames,
                 };
+                // SAFETY: the rows of `range` are in bounds and belong to this range only; the
+                // source's draws are in range (see UniformFrames).
+                unsafe { fill_rows(&self.table, &outs, range, &mut source) };
             });
             return Ok(());
         }
@@ -358,26 +357,25 @@ impl IndexSampler {
         let end_cursors: Mutex<Vec<u64>> = Mutex::new(base.clone());
         let task_frames = self.table.task_frames();
         for_each_chunk(&chunks, |c, range| {
-            let mut state: Vec<TaskCursor> = chunk_cursors[c]
-                .iter()
-                .zip(task_frames)
-                .map(|(&cursor, &frames)| TaskCursor::new(cursor, frames))
-                .collect();
             let first = start + range.start as u64;
-            let mut segments = SegmentTables::new(&tables, start, self.segment_size, first);
-            // SAFETY: the rows of `range` are in bounds and belong to this chunk only; the task
-            // comes from the alias table and the permutation keeps k below the task's frames.
-            let task_base = self.task_base;
-            unsafe {
-                fill_rows(&self.table, &outs, range, |i| {
-                    let g = start + i as u64;
-                    let task = segments.at(g).draw(CounterRng::at(task_base, g)) as usize;
-                    (task, self.next_frame(state.get_unchecked_mut(task), task))
-                })
+            let mut source = PermutedFrames {
+                sampler: self,
+                segments: SegmentTables::new(&tables, start, self.segment_size, first),
+                start,
+                task_base: self.task_base,
+                state: chunk_cursors[c]
+                    .iter()
+                    .zip(task_frames)
+                    .map(|(&cursor, &frames)| TaskCursor::new(cursor, frames))
+                    .collect(),
+                perms: Vec::new(),
             };
+            // SAFETY: the rows of `range` are in bounds and belong to this chunk only; the
+            // source's draws are in range (see PermutedFrames).
+            unsafe { fill_rows(&self.table, &outs, range, &mut source) };
             if c == chunks.len() - 1 {
                 *end_cursors.lock().unwrap_or_else(|e| e.into_inner()) =
-                    state.iter().map(TaskCursor::cursor).collect();
+                    source.state.iter().map(TaskCursor::cursor).collect();
             }
         });
         self.remember(
@@ -385,24 +383,6 @@ impl IndexSampler {
             &end_cursors.into_inner().unwrap_or_else(|e| e.into_inner()),
         );
         Ok(())
-    }
-
-    /// The frame of `task` at its cursor, advancing the cursor (a new permutation per epoch).
-    #[inline(always)]
-    fn next_frame(&self, c: &mut TaskCursor, task: usize) -> u64 {
-        if c.perm.is_none() {
-            let key = self.rng.block(stream::PERMUTATION + task as u64, c.epoch);
-            c.perm = Some(FeistelPermutation::new(c.frames, key));
-        }
-        // Set just above; the cold branch keeps the check out of the way.
-        let k = c.perm.as_ref().map_or(0, |p| p.apply(c.pos));
-        c.pos += 1;
-        if c.pos == c.frames {
-            c.pos = 0;
-            c.epoch += 1;
-            c.perm = None;
-        }
-        k
     }
 
     /// Index memory in bytes (episode table + cached alias tables).
@@ -418,14 +398,109 @@ impl IndexSampler {
     }
 }
 
+/// Rows with replacement: the task from the alias table, then a uniform frame of the task.
+/// Fields are copies, so the hot loop keeps them in registers.
+struct UniformFrames<'a> {
+    segments: SegmentTables<'a>,
+    start: u64,
+    task_base: u64,
+    frame_base: u64,
+    task_frames: &'a [u64],
+}
+
+impl RowSource for UniformFrames<'_> {
+    #[inline(always)]
+    fn draw(&mut self, i: usize) -> (usize, u64, u32) {
+        let g = self.start + i as u64;
+        let task = self.segments.at(g).draw(CounterRng::at(self.task_base, g)) as usize;
+        // SAFETY: the alias table has one column per task of the episode table (checked in
+        // IndexSampler::new), so task < num_tasks.
+        let frames = unsafe { *self.task_frames.get_unchecked(task) };
+        (task, below(CounterRng::at(self.frame_base, g), frames), 0)
+    }
+
+    #[inline(always)]
+    fn frame(&self, _task: usize, k: u64, _tag: u32) -> u64 {
+        k
+    }
+}
+
+/// Rows without replacement: the task from the alias table, then the next position of the
+/// task's permutation for its current epoch. `draw` advances the cursors (sequential);
+/// `frame` applies the permutation (independent per row).
+struct PermutedFrames<'a> {
+    sampler: &'a IndexSampler,
+    segments: SegmentTables<'a>,
+    start: u64,
+    task_base: u64,
+    state: Vec<TaskCursor>,
+    /// Permutations of the epochs this pass has entered; rows refer to them by index.
+    perms: Vec<FeistelPermutation>,
+}
+
+impl RowSource for PermutedFrames<'_> {
+    #[inline(always)]
+    fn draw(&mut self, i: usize) -> (usize, u64, u32) {
+        let g = self.start + i as u64;
+        let task = self.segments.at(g).draw(CounterRng::at(self.task_base, g)) as usize;
+        // SAFETY: task < num_tasks (one alias column per task) and state has num_tasks entries.
+        let c = unsafe { self.state.get_unchecked_mut(task) };
+        if c.slot == u32::MAX {
+            c.slot = self.perms.len() as u32;
+            let key = self
+                .sampler
+                .rng
+                .block(stream::PERMUTATION + task as u64, c.epoch);
+            self.perms.push(FeistelPermutation::new(c.frames, key));
+        }
+        let pending = (task, c.pos, c.slot);
+        c.pos += 1;
+        if c.pos == c.frames {
+            c.pos = 0;
+            c.epoch += 1;
+            c.slot = u32::MAX;
+        }
+        pending
+    }
+
+    #[inline(always)]
+    fn frame(&self, _task: usize, position: u64, slot: u32) -> u64 {
+        // SAFETY: slots handed out by draw index pushed permutations.
+        unsafe { self.perms.get_unchecked(slot as usize) }.apply(position)
+    }
+
+    /// Drops the permutations of finished epochs once they pile up (a one-frame task starts
+    /// an epoch on every draw): only the tasks' current ones can still be referred to.
+    #[inline(always)]
+    fn begin_block(&mut self) {
+        if self.perms.len() > 2 * self.state.len() + 64 {
+            self.compact_perms();
+        }
+    }
+}
+
+impl PermutedFrames<'_> {
+    #[cold]
+    fn compact_perms(&mut self) {
+        let mut kept = Vec::with_capacity(self.state.len());
+        for c in &mut self.state {
+            if c.slot != u32::MAX {
+                kept.push(self.perms[c.slot as usize].clone());
+                c.slot = (kept.len() - 1) as u32;
+            }
+        }
+        self.perms = kept;
+    }
+}
+
 /// A task's place in its permutation stream during a pass.
 struct TaskCursor {
     frames: u64,
     epoch: u64,
     /// Position within the epoch (< frames).
     pos: u64,
-    /// The epoch's permutation, built when the task is first drawn in the epoch.
-    perm: Option<FeistelPermutation>,
+    /// Index of the epoch's permutation in the pass's list; u32::MAX until first drawn.
+    slot: u32,
 }
 
 impl TaskCursor {
@@ -434,7 +509,7 @@ impl TaskCursor {
             frames,
             epoch: cursor / frames.max(1),
             pos: cursor % frames.max(1),
-            perm: None,
+            slot: u32::MAX,
         }
     }
 
