@@ -15,6 +15,7 @@ use crate::parallel::SharedSlice;
 const BLOCK: usize = 32;
 
 /// The four output columns, written at disjoint positions by the worker threads.
+#[derive(Clone, Copy)]
 pub(crate) struct Outputs<'a> {
     pub task: SharedSlice<'a, i64>,
     pub episode: SharedSlice<'a, i64>,
@@ -75,12 +76,13 @@ pub(crate) unsafe fn fill_rows(
     source: &mut impl RowSource,
 ) {
     let table = table.view();
+    let outs = *outs;
     let blocks = rows.len().div_ceil(BLOCK);
     let mut ring = [Block::EMPTY, Block::EMPTY, Block::EMPTY];
     for b in 0..blocks + 2 {
         if b >= 2 {
             // SAFETY: the block was staged from in-range draws; its rows are ours.
-            unsafe { resolve(&table, outs, &ring[(b - 2) % 3]) };
+            unsafe { resolve(&table, &outs, &ring[(b - 2) % 3]) };
         }
         if b >= 1 && b <= blocks {
             // SAFETY: the block's slots come from guide_slot of in-range draws.
@@ -88,11 +90,13 @@ pub(crate) unsafe fn fill_rows(
         }
         if b < blocks {
             let block = &mut ring[b % 3];
-            block.first_row = rows.start + b * BLOCK;
-            block.len = BLOCK.min(rows.end - block.first_row);
+            let first = rows.start + b * BLOCK;
+            let len = BLOCK.min(rows.end - first);
+            block.first_row = first;
+            block.len = len;
             source.begin_block();
-            for j in 0..block.len.min(BLOCK) {
-                let i = block.first_row + j;
+            for j in 0..len {
+                let i = first + j;
                 let (t, value, tag) = source.draw(i);
                 // SAFETY: row i is ours.
                 unsafe { outs.task.write(i, t as i64) };
@@ -100,7 +104,7 @@ pub(crate) unsafe fn fill_rows(
                 block.k[j] = value;
                 block.tag[j] = tag;
             }
-            for j in 0..block.len.min(BLOCK) {
+            for j in 0..len {
                 let t = block.task[j] as usize;
                 let k = source.frame(t, block.k[j], block.tag[j]);
                 // SAFETY: (t, k) in range per the contract.

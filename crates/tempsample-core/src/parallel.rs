@@ -121,12 +121,21 @@ pub fn for_each_chunk(
     });
 }
 
-/// A slice that several threads write at disjoint indices.
+/// A slice that several threads write at disjoint indices. Copyable, so a hot loop can hold
+/// its own copy of the pointer instead of reloading it through a reference after every store.
 pub struct SharedSlice<'a, T> {
     ptr: *mut T,
     len: usize,
     _borrow: std::marker::PhantomData<&'a mut [T]>,
 }
+
+impl<T> Clone for SharedSlice<'_, T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+
+impl<T> Copy for SharedSlice<'_, T> {}
 
 // SAFETY: writers promise disjoint indices (see `write`), so sharing the pointer is sound.
 unsafe impl<T: Send> Send for SharedSlice<'_, T> {}
