@@ -7,14 +7,12 @@
 use crate::error::{Result, SampleError};
 use crate::huge_pages::HugeBuf;
 
-/// One episode as seen from its task: where it starts among the task's frames and globally.
+/// One episode as seen from its task: where it starts within the task and globally.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 #[repr(C)]
 pub struct Entry {
-    /// Position of the episode's first frame with all frames laid out task after task (the
-    /// tasks' episodes in table order): frames of earlier tasks plus frames of this task before
-    /// this episode. Strictly increasing along the table, so a search needs no task bounds.
-    pub key: u64,
+    /// Frames of the task before this episode.
+    pub task_offset: u64,
     /// Global index of the episode's first frame.
     pub global_start: u64,
     pub episode: u32,
@@ -30,8 +28,6 @@ pub struct EpisodeTable {
     task_episode_counts: Vec<u64>,
     /// Range of task t in `entries`.
     task_offsets: Vec<usize>,
-    /// Frames of tasks before t: frame k of task t has the key `task_base[t] + k`.
-    task_base: Vec<u64>,
     /// Episodes grouped by task, in episode order within a task.
     entries: HugeBuf<Entry>,
     guide_offsets: Vec<usize>,
@@ -98,14 +94,8 @@ impl EpisodeTable {
         }
         task_offsets.push(acc);
         let mut fill = task_offsets.clone();
-        let mut task_base = Vec::with_capacity(num_tasks);
-        let mut before = 0u64;
-        for &frames in &task_frames {
-            task_base.push(before);
-            before += frames;
-        }
         let blank = Entry {
-            key: 0,
+            task_offset: 0,
             global_start: 0,
             episode: 0,
             length: 0,
@@ -116,7 +106,7 @@ impl EpisodeTable {
         for (e, (&len, &task)) in lengths.iter().zip(tasks).enumerate() {
             let t = task as usize;
             entries[fill[t]] = Entry {
-                key: task_base[t] + running[t],
+                task_offset: running[t],
                 global_start: global,
                 episode: e as u32,
                 length: len as u32,
@@ -146,8 +136,7 @@ impl EpisodeTable {
             let mut j = 0usize;
             for b in 0..buckets {
                 let first_frame = b << shift;
-                let first_key = task_base[t] + first_frame;
-                while j + 1 < task_entries.len() && task_entries[j + 1].key <= first_key {
+                while j + 1 < task_entries.len() && task_entries[j + 1].task_offset <= first_frame {
                     j += 1;
                 }
                 // Indices into the whole table (< u32::MAX episodes): no task base to add later.
@@ -166,7 +155,6 @@ impl EpisodeTable {
             task_frames,
             task_episode_counts,
             task_offsets,
-            task_base,
             guide_offsets,
             guide_shift,
         })
@@ -224,15 +212,15 @@ impl EpisodeTable {
         (self.guide[slot] as usize, self.guide[slot + 1] as usize)
     }
 
-    /// Key `key` (see [`Entry::key`]) in the lookup window `lo..=hi` -> the entry and the
-    /// frame within the episode.
+    /// Frame `k` of a task whose lookup window is `lo..=hi` -> the entry and the frame within
+    /// the episode.
     #[inline(always)]
-    pub fn locate_in(&self, lo: usize, hi: usize, key: u64) -> (&Entry, u64) {
+    pub fn locate_in(&self, lo: usize, hi: usize, k: u64) -> (&Entry, u64) {
         let window = &self.entries[lo..=hi];
-        // Last entry in the window whose first frame is <= the key.
-        let j = window.partition_point(|e| e.key <= key) - 1;
+        // Last entry in the window whose first frame is <= k.
+        let j = window.partition_point(|e| e.task_offset <= k) - 1;
         let entry = &window[j];
-        (entry, key - entry.key)
+        (entry, k - entry.task_offset)
     }
 
     /// The hot path's view of the table: its arrays as plain slices, so a caller's loop keeps
@@ -241,7 +229,6 @@ impl EpisodeTable {
     #[inline(always)]
     pub fn view(&self) -> LookupView<'_> {
         LookupView {
-            task_base: &self.task_base,
             guide_offsets: &self.guide_offsets,
             guide_shift: &self.guide_shift,
             guide: &self.guide,
@@ -253,7 +240,7 @@ impl EpisodeTable {
     #[inline]
     pub fn locate(&self, task: usize, k: u64) -> (u32, u64) {
         let (lo, hi) = self.window(self.guide_slot(task, k));
-        let (entry, frame) = self.locate_in(lo, hi, self.task_base[task] + k);
+        let (entry, frame) = self.locate_in(lo, hi, k);
         (entry.episode, frame)
     }
 
@@ -262,14 +249,13 @@ impl EpisodeTable {
         self.entries.allocated_bytes()
             + self.guide.allocated_bytes()
             + (self.task_offsets.len() + self.guide_offsets.len()) * 8
-            + self.num_tasks * 28
+            + self.num_tasks * 20
     }
 }
 
 /// Unchecked lookups for the sampler's hot loop; see [`EpisodeTable::view`].
 #[derive(Clone, Copy)]
 pub struct LookupView<'a> {
-    task_base: &'a [u64],
     guide_offsets: &'a [usize],
     guide_shift: &'a [u32],
     guide: &'a [u32],
@@ -289,17 +275,6 @@ impl<'a> LookupView<'a> {
             *self.guide_offsets.get_unchecked(task)
                 + (k >> *self.guide_shift.get_unchecked(task)) as usize
         }
-    }
-
-    /// The key of frame `k` of `task` (see [`Entry::key`]).
-    ///
-    /// # Safety
-    /// `task < num_tasks`.
-    #[inline(always)]
-    pub unsafe fn key(&self, task: usize, k: u64) -> u64 {
-        debug_assert!(task < self.task_base.len());
-        // SAFETY: per the contract.
-        unsafe { *self.task_base.get_unchecked(task) + k }
     }
 
     /// Address of guide slot `slot` (for prefetching; never dereferenced here).
@@ -334,27 +309,27 @@ impl<'a> LookupView<'a> {
     /// [`EpisodeTable::locate_in`] without bounds checks.
     ///
     /// # Safety
-    /// `(lo, hi)` comes from [`window`](Self::window) for the same `key`'s task and frame.
+    /// `(lo, hi)` comes from [`window`](Self::window) for a frame `k` of the same task.
     #[inline(always)]
-    pub unsafe fn locate_in(&self, lo: usize, hi: usize, key: u64) -> (&'a Entry, u64) {
+    pub unsafe fn locate_in(&self, lo: usize, hi: usize, k: u64) -> (&'a Entry, u64) {
         debug_assert!(lo <= hi && hi < self.entries.len());
-        // SAFETY (all reads): every index read is <= hi < entries.len(), and >= 0.
-        let first = |i: usize| unsafe { self.entries.get_unchecked(i).key };
-        // The answer is the last entry of the window whose first frame is <= the key. Windows
-        // of up to 3 entries (buckets are about one mean episode long) take two comparisons
-        // and no branch on the key: keys increase along the whole table, so the entry before
-        // the window (another task's, or the same task's earlier one) never passes, and for
-        // the first entry of the table `hi - 1` saturates to `hi`, whose key is 0.
+        // The window's first entry starts at or before k; the answer is the last one that does.
+        // Windows of up to 3 entries (the common case: buckets are about one mean episode long)
+        // are decided by two comparisons and no branch that depends on k: step back from hi
+        // past the entries that start after k. The second comparison reads max(hi - 1, lo),
+        // which for narrower windows is lo, whose start never exceeds k. Longer ones bisect.
+        // SAFETY (all reads): lo <= i <= hi < entries.len() per the contract.
+        let offset = |i: usize| unsafe { self.entries.get_unchecked(i).task_offset };
         let j = if hi - lo <= 2 {
-            hi - (first(hi) > key) as usize - (first(hi.saturating_sub(1)) > key) as usize
+            hi - (offset(hi) > k) as usize - (offset(hi.saturating_sub(1).max(lo)) > k) as usize
         } else {
             // SAFETY: as above.
             let window = unsafe { self.entries.get_unchecked(lo..=hi) };
-            lo + window.partition_point(|e| e.key <= key) - 1
+            lo + window.partition_point(|e| e.task_offset <= k) - 1
         };
-        // SAFETY: lo - 1 <= j <= hi, and j >= lo whenever the key is in the window.
+        // SAFETY: lo <= j <= hi.
         let entry = unsafe { self.entries.get_unchecked(j) };
-        (entry, key - entry.key)
+        (entry, k - entry.task_offset)
     }
 }
 
@@ -410,7 +385,9 @@ mod tests {
     /// of every size (many short episodes per bucket, and buckets inside one long episode).
     #[test]
     fn unchecked_lookup_matches_on_every_frame() {
-        let mut lengths: Vec<i64> = (0..300).map(|e| 1 + (e * 7919 % 13)).collect();
+        // The first episode is long, so the table's first window is entry 0 alone.
+        let mut lengths: Vec<i64> = vec![200];
+        lengths.extend((1..300).map(|e| 1 + (e * 7919 % 13)));
         lengths.extend([500, 1, 1, 1, 1, 1, 1, 2, 900, 3]);
         let tasks: Vec<i64> = (0..lengths.len() as i64).map(|e| e % 4).collect();
         let t = EpisodeTable::new(&lengths, &tasks, None).unwrap();
@@ -423,7 +400,7 @@ mod tests {
                     let slot = view.guide_slot(task, k);
                     let (lo, hi) = view.window(slot);
                     widths.insert(hi - lo);
-                    view.locate_in(lo, hi, view.key(task, k))
+                    view.locate_in(lo, hi, k)
                 };
                 assert_eq!(
                     (entry.episode, frame),

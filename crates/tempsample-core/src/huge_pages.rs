@@ -8,6 +8,7 @@
 //! Elsewhere this is an ordinary allocation.
 
 use std::alloc::{alloc, dealloc, handle_alloc_error, Layout};
+use std::mem::MaybeUninit;
 use std::ops::Deref;
 use std::ptr::NonNull;
 
@@ -16,21 +17,33 @@ const HUGE_PAGE: usize = 2 << 20;
 /// rounding up to whole 2 MiB pages would be a large share of it.
 const MIN_BYTES: usize = 8 << 20;
 
-/// A zero-filled `Vec<i64>` of `len` elements whose pages the kernel may back with 2 MiB pages
-/// when it is large. For big output arrays: filling fresh memory costs one page fault per 4 KiB
-/// page otherwise (~2 us each in a VM), which can exceed the work of writing the values.
-///
-/// The memory comes from `calloc` (what `vec![0; n]` uses): a fresh mapping for large sizes,
-/// zero without being written, so the caller's fill is its first touch. A `resize` would write
-/// every byte once more before the caller does.
-pub fn zeroed_vec(len: usize) -> Vec<i64> {
-    let v = vec![0i64; len];
-    let bytes = len * std::mem::size_of::<i64>();
+/// A `Vec` of `len` uninitialised elements whose pages the kernel may back with 2 MiB pages
+/// when it is large. For output columns the sampler fills completely: filling fresh memory
+/// costs one page fault per 4 KiB page otherwise (~2 us each in a VM), which can exceed the
+/// work of writing the values, and zeroing first (`calloc`, `resize`) writes every byte twice.
+/// Once glibc has seen a column this size freed it serves the next one from its heap, already
+/// mapped: no faults and no zeroing.
+pub fn uninit_vec<T>(len: usize) -> Vec<MaybeUninit<T>> {
+    let mut v: Vec<MaybeUninit<T>> = Vec::with_capacity(len);
+    // SAFETY: MaybeUninit<T> needs no initialisation; the capacity is len.
+    unsafe { v.set_len(len) };
+    let bytes = len * std::mem::size_of::<T>();
     if bytes >= 2 * HUGE_PAGE {
-        // Before the first touch (fresh calloc'd mappings are not written by calloc).
+        // A hint only; it matters for a fresh mapping, before the first touch.
         advise_huge(v.as_ptr() as usize, bytes);
     }
     v
+}
+
+/// The `Vec<T>` of a `Vec<MaybeUninit<T>>` whose elements are all initialised.
+///
+/// # Safety
+/// Every element of `v` has been written.
+pub unsafe fn assume_init_vec<T>(v: Vec<MaybeUninit<T>>) -> Vec<T> {
+    let mut v = std::mem::ManuallyDrop::new(v);
+    // SAFETY: MaybeUninit<T> has T's layout, the allocation is handed over whole, and the
+    // caller promises every element is initialised.
+    unsafe { Vec::from_raw_parts(v.as_mut_ptr() as *mut T, v.len(), v.capacity()) }
 }
 
 /// Asks for huge pages on the 2 MiB-aligned part of `[start, start + bytes)`, which must lie in

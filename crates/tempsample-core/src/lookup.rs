@@ -43,7 +43,7 @@ struct Block {
     len: usize,
     task: [u32; BLOCK],
     tag: [u32; BLOCK],
-    /// The pending value, then the row's key (see `Entry::key`).
+    /// The pending value, then the row's frame of its task.
     k: [u64; BLOCK],
     slot: [usize; BLOCK],
     lo: [u32; BLOCK],
@@ -108,9 +108,9 @@ pub(crate) unsafe fn fill_rows(
                 let t = block.task[j] as usize;
                 let k = source.frame(t, block.k[j], block.tag[j]);
                 // SAFETY: (t, k) in range per the contract.
-                let (slot, key) = unsafe { (table.guide_slot(t, k), table.key(t, k)) };
+                let slot = unsafe { table.guide_slot(t, k) };
                 prefetch(table.guide_addr(slot));
-                block.k[j] = key;
+                block.k[j] = k;
                 block.slot[j] = slot;
             }
         }
@@ -123,9 +123,8 @@ unsafe fn stage(table: &LookupView<'_>, block: &mut Block) {
     for j in 0..block.len.min(BLOCK) {
         // SAFETY: per fill_rows, the slot is a guide slot of an in-range (task, k).
         let (lo, hi) = unsafe { table.window(block.slot[j]) };
-        // Entries hi - 1 and hi are what a window of up to 3 reads (see locate_in); they can
-        // straddle cache lines: fetch both ends.
-        prefetch(table.entry_addr(hi.saturating_sub(1)));
+        // A window can straddle cache lines: fetch both ends.
+        prefetch(table.entry_addr(lo));
         prefetch(
             (table.entry_addr(hi) as *const u8).wrapping_add(std::mem::size_of::<Entry>() - 1),
         );
@@ -138,7 +137,7 @@ unsafe fn stage(table: &LookupView<'_>, block: &mut Block) {
 #[inline(always)]
 unsafe fn resolve(table: &LookupView<'_>, outs: &Outputs<'_>, block: &Block) {
     for j in 0..block.len.min(BLOCK) {
-        // SAFETY: the window was computed for this row's key (stage).
+        // SAFETY: the window was computed for this row's k (stage).
         let (entry, frame) =
             unsafe { table.locate_in(block.lo[j] as usize, block.hi[j] as usize, block.k[j]) };
         let i = block.first_row + j;

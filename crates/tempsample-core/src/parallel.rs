@@ -151,6 +151,15 @@ impl<'a, T> SharedSlice<'a, T> {
         }
     }
 
+    /// A write-only view of memory that is not initialised yet: only `write` may be used.
+    pub fn from_uninit(slice: &'a mut [std::mem::MaybeUninit<T>]) -> Self {
+        Self {
+            ptr: slice.as_mut_ptr() as *mut T,
+            len: slice.len(),
+            _borrow: std::marker::PhantomData,
+        }
+    }
+
     pub fn len(&self) -> usize {
         self.len
     }

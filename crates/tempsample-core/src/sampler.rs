@@ -10,12 +10,14 @@
 use crate::alias::{AliasTable, AliasView};
 use crate::episodes::EpisodeTable;
 use crate::error::{Result, SampleError};
+use crate::huge_pages::{assume_init_vec, uninit_vec};
 use crate::lookup::{fill_rows, Outputs, RowSource};
 use crate::mixture::{Mixture, MixtureKind};
 use crate::parallel::{for_each_chunk, for_each_range, split, SharedSlice};
 use crate::permutation::FeistelPermutation;
 use crate::rng::{below, stream, CounterRng};
 use std::collections::{BTreeMap, HashMap};
+use std::mem::MaybeUninit;
 use std::sync::{Arc, Mutex};
 use xxhash_rust::xxh3::Xxh3;
 
@@ -301,16 +303,40 @@ impl IndexSampler {
                 "output buffers differ in length".into(),
             ));
         }
-        let end = checked_end(start, count)?;
-        if count == 0 {
-            return Ok(());
-        }
         let outs = Outputs {
             task: SharedSlice::new(out.task_index),
             episode: SharedSlice::new(out.episode_index),
             frame: SharedSlice::new(out.frame_index),
             index: SharedSlice::new(out.index),
         };
+        self.fill(start, count, outs)
+    }
+
+    /// Samples `start..start + count` into four fresh columns: task, episode, frame, index.
+    /// The columns are not zeroed first (the sampler writes every element).
+    pub fn sample_vecs(&self, start: u64, count: usize) -> Result<[Vec<i64>; 4]> {
+        let mut cols: [Vec<MaybeUninit<i64>>; 4] = std::array::from_fn(|_| uninit_vec(count));
+        let [t, e, f, i] = &mut cols;
+        let outs = Outputs {
+            task: SharedSlice::from_uninit(t),
+            episode: SharedSlice::from_uninit(e),
+            frame: SharedSlice::from_uninit(f),
+            index: SharedSlice::from_uninit(i),
+        };
+        self.fill(start, count, outs)?;
+        // SAFETY: `fill` returned Ok, and then it has written every row of every column (each
+        // row belongs to exactly one range or chunk, and fill_rows writes all four columns of
+        // each of its rows). On an error the columns are dropped unread.
+        Ok(cols.map(|c| unsafe { assume_init_vec(c) }))
+    }
+
+    /// Writes every row `0..count` of `outs` (all four columns) with samples `start..`, or
+    /// returns an error before writing anything. The outputs are only ever written.
+    fn fill(&self, start: u64, count: usize, outs: Outputs<'_>) -> Result<()> {
+        let end = checked_end(start, count)?;
+        if count == 0 {
+            return Ok(());
+        }
         let tables = self.tables_for_range(start, end)?;
         if self.config.replacement {
             let task_frames = self.table.task_frames();

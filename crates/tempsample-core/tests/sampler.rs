@@ -268,3 +268,22 @@ fn seeds_differ_and_config_errors() {
     let m2 = Mixture::weights(&[1.0, 1.0]).unwrap();
     assert!(IndexSampler::new(empty_task, m2, cfg).is_err());
 }
+
+/// Fresh (uninitialised, then completely written) columns equal the ones filled in place, for
+/// both modes, sizes below and above the parallel threshold, and an empty call.
+#[test]
+fn fresh_columns_match_sample_into() {
+    let m = Mixture::proportional(&[3000.0, 50.0, 50.0]).unwrap();
+    for replacement in [true, false] {
+        let s = sampler(m.clone(), 1 << 30, replacement, 5);
+        for (start, count) in [(0u64, 0usize), (7, 1), (100, 1000), (12_345, 300_000)] {
+            let [task, episode, frame, index] = s.sample_vecs(start, count).unwrap();
+            let d = draw(&s, start, count);
+            assert_eq!(task, d.task, "{replacement} {count}");
+            assert_eq!(episode, d.episode);
+            assert_eq!(frame, d.frame);
+            assert_eq!(index, d.index);
+        }
+        assert!(s.sample_vecs(u64::MAX, 2).is_err());
+    }
+}

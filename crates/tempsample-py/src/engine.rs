@@ -7,7 +7,6 @@ use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyTuple};
 use pyo3::BoundObject;
 use tempsample_core::episodes::EpisodeTable;
-use tempsample_core::huge_pages::zeroed_vec;
 use tempsample_core::mixture::Mixture;
 use tempsample_core::partition;
 use tempsample_core::sampler::{self, SampleOut, SamplerConfig};
@@ -369,27 +368,9 @@ impl IndexSampler {
         let count = non_negative(count, "count")? as usize;
         let Some(dict) = out else {
             // Fresh columns: allocated and filled without the GIL, handed to numpy uncopied.
-            let mut cols: Vec<Vec<i64>> = py
-                .detach(|| {
-                    let mut cols: Vec<Vec<i64>> = (0..4).map(|_| zeroed_vec(count)).collect();
-                    let [t, e, f, i] = &mut cols[..] else {
-                        unreachable!("four columns")
-                    };
-                    self.inner
-                        .sample_into(
-                            start,
-                            SampleOut {
-                                task_index: t,
-                                episode_index: e,
-                                frame_index: f,
-                                index: i,
-                            },
-                        )
-                        .map(|()| cols)
-                })
-                .py()?;
+            let cols = py.detach(|| self.inner.sample_vecs(start, count)).py()?;
             let result = PyDict::new(py);
-            for (name, col) in OUTPUT_NAMES.iter().zip(cols.drain(..)) {
+            for (name, col) in OUTPUT_NAMES.iter().zip(cols) {
                 result.set_item(name, PyArray1::from_vec(py, col))?;
             }
             return Ok(result);
