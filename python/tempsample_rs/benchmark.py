@@ -86,15 +86,17 @@ def run(args) -> int:
         if frames <= 10**7:
             w = per_frame_weights(lengths, tasks, probs)
             n = min(draws, 200_000)
-            row["numpy_choice"] = best_of(lambda: rng.choice(frames, size=n, p=w), 1) / n
+            # Best of 3 like ours: one run of a baseline can land on a noisy moment of the VM
+            # and inflate every ratio.
+            row["numpy_choice"] = best_of(lambda: rng.choice(frames, size=n, p=w)) / n
             if torch is not None:
                 tw = torch.from_numpy(w)
                 if frames <= 2**24:
                     row["torch_multinomial"] = (
-                        best_of(lambda: torch.multinomial(tw, n, replacement=True), 1) / n
+                        best_of(lambda: torch.multinomial(tw, n, replacement=True)) / n
                     )
                     sampler = torch.utils.data.WeightedRandomSampler(tw, n)
-                    row["weighted_random_sampler"] = best_of(lambda: list(sampler), 1) / n
+                    row["weighted_random_sampler"] = best_of(lambda: list(sampler)) / n
                 else:
                     try:
                         torch.multinomial(tw, 10, replacement=True)
@@ -178,15 +180,16 @@ def print_table(rows, threads):
             + " | ".join(cells)
             + f" | {r['bytes_per_episode']:.1f} |"
         )
-    print("\nratios (baseline / ours_full_repl_1t)\n")
-    for r in rows:
-        ours = r["ours_full_repl_1t"]
-        parts = [
-            f"{c}: {r[c] / ours:.0f}x"
-            for c in ["numpy_choice", "torch_multinomial", "numpy_two_level"]
-            if isinstance(r.get(c), float) and not np.isnan(r[c])
-        ]
-        print(f"- {r['frames']:.0e} frames: " + ", ".join(parts))
+    for ours_col in ("ours_full_repl_1t", f"ours_full_repl_{threads}t"):
+        print(f"\nratios (baseline / {ours_col})\n")
+        for r in rows:
+            ours = r[ours_col]
+            parts = [
+                f"{c}: {r[c] / ours:.0f}x"
+                for c in ["numpy_choice", "torch_multinomial", "numpy_two_level"]
+                if isinstance(r.get(c), float) and not np.isnan(r[c])
+            ]
+            print(f"- {r['frames']:.0e} frames: " + ", ".join(parts))
 
 
 if __name__ == "__main__":
