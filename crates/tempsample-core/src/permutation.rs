@@ -18,7 +18,12 @@ pub struct FeistelPermutation {
     /// Moduli of the two halves: a = 2^k, b = ceil(n / a).
     a: u64,
     b: u64,
+    /// (64 - k) mod 64: the top k bits of a hash are `h >> top_shift` (for k = 0 the shift is 0
+    /// and the mask by a - 1 = 0 discards the value anyway).
+    top_shift: u32,
     keys: [u64; ROUNDS],
+    /// `keys[i] >> 32`, precomputed off the rounds' dependency chain.
+    key_hi: [u64; ROUNDS],
 }
 
 /// `h * m / 2^64`: maps a well-mixed 64-bit hash onto `0..m`.
@@ -27,11 +32,12 @@ fn scale(h: u64, m: u64) -> u64 {
     ((h as u128 * m as u128) >> 64) as u64
 }
 
+/// The round function; `key_hi` is `key >> 32`.
 #[inline(always)]
-fn round_function(x: u64, key: u64) -> u64 {
+fn round_function(x: u64, key: u64, key_hi: u64) -> u64 {
     // The top bits of a product with an odd constant depend on every bit of the (keyed) input;
     // `scale` reads the top bits. One multiply per round, a bijection by construction anyway.
-    ((x ^ key).wrapping_add(key >> 32)).wrapping_mul(0x9E37_79B9_7F4A_7C15)
+    ((x ^ key).wrapping_add(key_hi)).wrapping_mul(0x9E37_79B9_7F4A_7C15)
 }
 
 impl FeistelPermutation {
@@ -60,7 +66,9 @@ impl FeistelPermutation {
             shift,
             a,
             b,
+            top_shift: (64 - shift) % 64,
             keys,
+            key_hi: keys.map(|k| k >> 32),
         }
     }
 
@@ -70,12 +78,12 @@ impl FeistelPermutation {
     fn encrypt(&self, x: u64) -> u64 {
         let mut left = x & (self.a - 1);
         let mut right = x >> self.shift;
-        for (i, &k) in self.keys.iter().enumerate() {
-            let h = round_function(right, k);
+        for i in 0..ROUNDS {
+            let h = round_function(right, self.keys[i], self.key_hi[i]);
             let next = if i % 2 == 0 {
-                // Z_a with a = 2^shift: scale(h, a) is h's top `shift` bits (two shifts so that
-                // shift = 0 gives 0) and the reduction is a mask. Same values, shorter chain.
-                (left + ((h >> 1) >> (63 - self.shift))) & (self.a - 1)
+                // Z_a with a = 2^shift: scale(h, a) is h's top `shift` bits and the reduction is
+                // a mask. Same values as the general round, shorter chain.
+                (left + (h >> self.top_shift)) & (self.a - 1)
             } else {
                 // left < b and the scaled hash < b: one conditional subtraction reduces.
                 let next = left + scale(h, self.b);
