@@ -31,7 +31,7 @@ pub(crate) trait RowSource {
     fn draw(&mut self, i: usize) -> (usize, u64, u32);
     /// The frame (of the task) that a pending value stands for. Called for a block's rows
     /// after `draw` has been called for all of them, before the next block is drawn.
-    fn frame(&self, task: usize, value: u64, tag: u32) -> u64;
+    fn frame(&self, value: u64, tag: u32) -> u64;
     /// Called before each block's draws: pending values of earlier blocks are all resolved.
     #[inline(always)]
     fn begin_block(&mut self) {}
@@ -106,7 +106,7 @@ pub(crate) unsafe fn fill_rows(
             }
             for j in 0..len {
                 let t = block.task[j] as usize;
-                let k = source.frame(t, block.k[j], block.tag[j]);
+                let k = source.frame(block.k[j], block.tag[j]);
                 // SAFETY: (t, k) in range per the contract.
                 let slot = unsafe { table.guide_slot(t, k) };
                 prefetch(table.guide_addr(slot));
@@ -221,7 +221,7 @@ mod tests {
                         // The frame is handed over in two halves to check both pass through.
                         (t, k >> 3, (k & 7) as u32)
                     }
-                    fn frame(&self, _task: usize, value: u64, tag: u32) -> u64 {
+                    fn frame(&self, value: u64, tag: u32) -> u64 {
                         (value << 3) | tag as u64
                     }
                 }

@@ -263,6 +263,13 @@ impl IndexSampler {
                 self.table.num_tasks()
             )));
         }
+        for (t, (&c, &frames)) in cursors.iter().zip(self.table.task_frames()).enumerate() {
+            if frames == 0 && c != 0 {
+                return Err(SampleError::InvalidArgument(format!(
+                    "cursors[{t}] = {c}, but task {t} has no frames and is never drawn"
+                )));
+            }
+        }
         let sum: u128 = cursors.iter().map(|&c| c as u128).sum();
         if sum != position as u128 {
             return Err(SampleError::InvalidArgument(format!(
@@ -385,7 +392,7 @@ impl IndexSampler {
         for_each_chunk(&chunks, |c, range| {
             let first = start + range.start as u64;
             let mut source = PermutedFrames {
-                sampler: self,
+                rng: self.rng,
                 segments: SegmentTables::new(&tables, start, self.segment_size, first),
                 start,
                 task_base: self.task_base,
@@ -446,7 +453,7 @@ impl RowSource for UniformFrames<'_> {
     }
 
     #[inline(always)]
-    fn frame(&self, _task: usize, k: u64, _tag: u32) -> u64 {
+    fn frame(&self, k: u64, _tag: u32) -> u64 {
         k
     }
 }
@@ -455,7 +462,7 @@ impl RowSource for UniformFrames<'_> {
 /// task's permutation for its current epoch. `draw` advances the cursors (sequential);
 /// `frame` applies the permutation (independent per row).
 struct PermutedFrames<'a> {
-    sampler: &'a IndexSampler,
+    rng: CounterRng,
     segments: SegmentTables<'a>,
     start: u64,
     task_base: u64,
@@ -473,10 +480,7 @@ impl RowSource for PermutedFrames<'_> {
         let c = unsafe { self.state.get_unchecked_mut(task) };
         if c.slot == u32::MAX {
             c.slot = self.perms.len() as u32;
-            let key = self
-                .sampler
-                .rng
-                .block(stream::PERMUTATION + task as u64, c.epoch);
+            let key = self.rng.block(stream::PERMUTATION + task as u64, c.epoch);
             self.perms.push(FeistelPermutation::new(c.frames, key));
         }
         let pending = (task, c.pos, c.slot);
@@ -490,7 +494,7 @@ impl RowSource for PermutedFrames<'_> {
     }
 
     #[inline(always)]
-    fn frame(&self, _task: usize, position: u64, slot: u32) -> u64 {
+    fn frame(&self, position: u64, slot: u32) -> u64 {
         // SAFETY: slots handed out by draw index pushed permutations.
         unsafe { self.perms.get_unchecked(slot as usize) }.apply(position)
     }
@@ -539,9 +543,13 @@ impl TaskCursor {
         }
     }
 
-    /// Draws of the task so far.
+    /// Draws of the task so far (a task without frames is never drawn: its cursor stays).
     fn cursor(&self) -> u64 {
-        self.epoch * self.frames + self.pos
+        if self.frames == 0 {
+            self.epoch
+        } else {
+            self.epoch * self.frames + self.pos
+        }
     }
 }
 

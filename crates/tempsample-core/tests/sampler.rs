@@ -287,3 +287,24 @@ fn fresh_columns_match_sample_into() {
         assert!(s.sample_vecs(u64::MAX, 2).is_err());
     }
 }
+
+/// A task without frames is never drawn, so a checkpoint claiming draws of it is refused, and
+/// its cursor stays 0 through calls that cross chunk boundaries.
+#[test]
+fn frameless_task_cursors() {
+    let table = EpisodeTable::new(&[10, 20, 5], &[0, 1, 0], Some(3)).unwrap();
+    let m = Mixture::weights(&[1.0, 1.0, 0.0]).unwrap();
+    let config = SamplerConfig {
+        total_samples: 1 << 30,
+        seed: 1,
+        replacement: false,
+        segment_size: None,
+    };
+    let s = IndexSampler::new(table, m, config).unwrap();
+    let err = s.insert_checkpoint(10, vec![5, 4, 1]).unwrap_err();
+    assert!(err.to_string().contains("cursors[2] = 1"), "{err}");
+    s.sample_vecs(0, 200_000).unwrap();
+    let cursors = s.cursors_at(200_000).unwrap();
+    assert_eq!(cursors[2], 0);
+    assert_eq!(cursors.iter().sum::<u64>(), 200_000);
+}
