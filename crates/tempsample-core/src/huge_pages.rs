@@ -20,9 +20,9 @@ const MIN_BYTES: usize = 8 << 20;
 /// A `Vec` of `len` uninitialised elements whose pages the kernel may back with 2 MiB pages
 /// when it is large. For output columns the sampler fills completely: filling fresh memory
 /// costs one page fault per 4 KiB page otherwise (~2 us each in a VM), which can exceed the
-/// work of writing the values, and zeroing first (`calloc`, `resize`) writes every byte twice.
-/// Once glibc has seen a column this size freed it serves the next one from its heap, already
-/// mapped: no faults and no zeroing.
+/// work of writing the values, and zeroing first (`resize`; `calloc` on reused heap memory)
+/// writes every byte twice. Once glibc has seen a column this size freed it serves the next
+/// one from its heap, already mapped: no faults and, uninitialised, no zeroing.
 pub fn uninit_vec<T>(len: usize) -> Vec<MaybeUninit<T>> {
     let mut v: Vec<MaybeUninit<T>> = Vec::with_capacity(len);
     // SAFETY: MaybeUninit<T> needs no initialisation; the capacity is len.

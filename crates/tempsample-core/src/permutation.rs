@@ -1,5 +1,5 @@
 //! Keyed pseudo-random permutations of `0..n` in O(1) memory: a 4-round Feistel network over the
-//! mixed-radix domain Z_a x Z_b (Black & Rogaway's "FE2", the construction inside NIST FF1), with
+//! mixed-radix domain Z_a x Z_b (Black & Rogaway's "FE2"; NIST FF1 uses the same form), with
 //! cycle-walking back into range.
 //!
 //! a = 2^k with k = floor(bits(n) / 2) and b = ceil(n / a), so a * b - n < a ~ sqrt(n): a lookup
