@@ -160,3 +160,18 @@ def test_remix_sampler_learns_weights_and_reports_them(experiment):
 
     w = load_remix_weights(files[0], ["press_button", "open_drawer"])
     assert w.tolist() == pytest.approx([weights["press_button"], weights["open_drawer"]])
+
+
+def test_runs_of_another_sampler_format_are_not_reused(experiment, tmp_path, monkeypatch):
+    """A new sample stream gives other runs: the run cache is keyed on SAMPLER_FORMAT."""
+    import shutil
+
+    root, argv = experiment
+    cache = tmp_path / "cache"
+    shutil.copytree(root / "cache", cache)
+    argv = [*TINY, "--out", str(tmp_path / "docs"), "--cache-dir", str(cache)]
+    before = set((cache / "runs").glob("*_seed*.json"))
+    monkeypatch.setattr(panda, "SAMPLER_FORMAT", panda.SAMPLER_FORMAT + 1)
+    assert _experiment(argv) == 0
+    # Both samplers trained again, under new keys.
+    assert len(set((cache / "runs").glob("*_seed*.json")) - before) == 2

@@ -144,3 +144,11 @@ def test_cli_experiment_without_name_prints_help(capsys):
 
     assert main(["experiment"]) == 2
     assert "parity" in capsys.readouterr().out
+
+
+def test_run_cache_is_keyed_on_the_sampler_format(monkeypatch):
+    """A new sample stream (SAMPLER_FORMAT) must not reuse runs trained on the old one."""
+    cfg = parity.ParityConfig(steps=30)
+    before = cfg.fingerprint()
+    monkeypatch.setattr(ts, "SAMPLER_FORMAT", ts.SAMPLER_FORMAT + 1)
+    assert cfg.fingerprint() != before

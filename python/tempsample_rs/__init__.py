@@ -4,7 +4,14 @@ The core import needs only numpy. ``tempsample_rs.torch`` (torch) and ``tempsamp
 (mujoco) are imported on demand.
 """
 
-from tempsample_rs._core import IndexSampler, Schedule, TaskMixture, __version__, rank_slice
+from tempsample_rs._core import (
+    SAMPLER_FORMAT,
+    IndexSampler,
+    Schedule,
+    TaskMixture,
+    __version__,
+    rank_slice,
+)
 from tempsample_rs.errors import *  # noqa: F401,F403
 from tempsample_rs.errors import __all__ as _error_names
 from tempsample_rs.mixtures import task_sizes
@@ -12,6 +19,7 @@ from tempsample_rs.stats import Normalizer, compute_stats, normalize_arrays, unn
 from tempsample_rs.store import Store, StoreWriter
 
 __all__ = [
+    "SAMPLER_FORMAT",
     "IndexSampler",
     "Normalizer",
     "Schedule",

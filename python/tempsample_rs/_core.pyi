@@ -6,6 +6,8 @@ import numpy as np
 import numpy.typing as npt
 
 __version__: str
+#: Version of the sample stream's definition (part of every sampler fingerprint).
+SAMPLER_FORMAT: int
 
 _ArrayLike = Union[npt.ArrayLike, Sequence[float], Sequence[int]]
 

@@ -21,6 +21,11 @@ use std::mem::MaybeUninit;
 use std::sync::{Arc, Mutex};
 use xxhash_rust::xxh3::Xxh3;
 
+/// Version of the sample stream's definition, part of every fingerprint. Bump it whenever the
+/// same inputs would give a different stream. 2: mixed-radix permutation (the order without
+/// replacement changed).
+pub const SAMPLER_FORMAT: u32 = 2;
+
 /// Default number of schedule segments over training.
 pub const DEFAULT_SEGMENTS: u64 = 1000;
 /// Below this many samples a call runs on the calling thread.
@@ -606,8 +611,7 @@ fn fingerprint(
     segment_size: u64,
 ) -> String {
     let mut h = Xxh3::new();
-    // /2: mixed-radix Feistel permutation (the without-replacement order changed).
-    h.update(b"tempsample-sampler/2");
+    h.update(format!("tempsample-sampler/{SAMPLER_FORMAT}").as_bytes());
     for w in table.episode_lengths() {
         h.update(&w.to_le_bytes());
     }

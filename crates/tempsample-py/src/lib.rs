@@ -10,6 +10,7 @@ mod store;
 #[pymodule(gil_used = false)]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    m.add("SAMPLER_FORMAT", tempsample_core::sampler::SAMPLER_FORMAT)?;
     engine::register(m)?;
     store::register(m)?;
     Ok(())

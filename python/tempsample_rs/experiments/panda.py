@@ -31,6 +31,7 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
+from tempsample_rs._core import SAMPLER_FORMAT
 from tempsample_rs.errors import InvalidArgumentError
 
 __all__ = [
@@ -625,6 +626,8 @@ def run_panda_experiment(
                     "episodes": config.episodes,
                     "eval_seed": config.eval_seed,
                     "training": _TRAINING_VERSION,
+                    # A new sample stream gives other runs: never reuse one across it.
+                    "sampler_format": SAMPLER_FORMAT,
                 }
                 if sampler == "remix":
                     keyed["remix"] = {"settings": remix, "version": _REMIX_VERSION}

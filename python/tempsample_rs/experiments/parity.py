@@ -140,7 +140,10 @@ class ParityConfig:
 
     def fingerprint(self) -> str:
         """Short digest of the config (and code version) that names cached runs."""
-        doc = json.dumps({"v": _CODE_VERSION, **asdict(self)}, sort_keys=True)
+        doc = json.dumps(
+            {"v": _CODE_VERSION, "sampler_format": ts.SAMPLER_FORMAT, **asdict(self)},
+            sort_keys=True,
+        )
         return hashlib.sha256(doc.encode()).hexdigest()[:12]
 
 
