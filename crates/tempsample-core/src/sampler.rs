@@ -578,7 +578,7 @@ impl<'a> SegmentTables<'a> {
             tables,
             segment_size,
             current,
-            view: tables[current.min(tables.len().saturating_sub(1))].view(),
+            view: tables[current].view(),
             limit: (segment + 1).saturating_mul(segment_size),
         }
     }
@@ -586,7 +586,7 @@ impl<'a> SegmentTables<'a> {
     /// The table of sample `g`, one past the previous visit (or the first).
     #[inline(always)]
     fn at(&mut self, g: u64) -> AliasView<'a> {
-        debug_assert!(g < self.limit.saturating_add(1));
+        debug_assert!(g <= self.limit, "visits advance one sample at a time");
         if g >= self.limit {
             self.current += 1;
             self.limit = self.limit.saturating_add(self.segment_size);
