@@ -31,6 +31,13 @@ pub struct AliasView<'a> {
 }
 
 impl AliasView<'_> {
+    /// The columns as (pointer to pairs of u64: threshold, own | alias << 32; column count),
+    /// for vector kernels.
+    #[inline(always)]
+    pub(crate) fn raw(&self) -> (*const u64, u64) {
+        (self.columns.as_ptr() as *const u64, self.columns.len() as u64)
+    }
+
     /// The outcome for one uniform u64 (see [`AliasTable::draw`]).
     #[inline(always)]
     pub fn draw(&self, x: u64) -> u32 {

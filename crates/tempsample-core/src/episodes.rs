@@ -277,6 +277,16 @@ impl<'a> LookupView<'a> {
         }
     }
 
+    /// (guide offsets, guide shifts, guide) as pointers, for vector kernels.
+    #[inline(always)]
+    pub(crate) fn guide_parts(&self) -> (*const usize, *const u32, *const u32) {
+        (
+            self.guide_offsets.as_ptr(),
+            self.guide_shift.as_ptr(),
+            self.guide.as_ptr(),
+        )
+    }
+
     /// Address of guide slot `slot` (for prefetching; never dereferenced here).
     #[inline(always)]
     pub fn guide_addr(&self, slot: usize) -> *const u32 {

@@ -20,6 +20,7 @@ pub mod permutation;
 pub mod rng;
 pub mod sampler;
 pub mod schedule;
+pub mod simd;
 pub mod store;
 
 pub use error::{Result, SampleError};

@@ -12,7 +12,7 @@ use crate::episodes::{Entry, EpisodeTable, LookupView};
 use crate::parallel::SharedSlice;
 
 /// Rows per block: two blocks of work must cover a cache miss to DRAM.
-const BLOCK: usize = 32;
+pub(crate) const BLOCK: usize = crate::simd::ROWS;
 
 /// The four output columns, written at disjoint positions by the worker threads.
 #[derive(Clone, Copy)]
@@ -32,20 +32,37 @@ pub(crate) trait RowSource {
     /// The frame (of the task) that a pending value stands for. Called for a block's rows
     /// after `draw` has been called for all of them, before the next block is drawn.
     fn frame(&self, value: u64, tag: u32) -> u64;
-    /// Called before each block's draws: pending values of earlier blocks are all resolved.
+    /// Called before the draws of each block (rows `first_row..first_row + len`); pending
+    /// values of earlier blocks are all resolved by then.
     #[inline(always)]
-    fn begin_block(&mut self) {}
+    fn begin_block(&mut self, _first_row: usize, _len: usize) {}
+    /// Draws a whole block of `BLOCK` rows from `block.first_row` at once, if the source can:
+    /// writes the rows' tasks to `outs.task`, fills `block.task`, `block.k` (the frames, not
+    /// pending values) and `block.slot`, and prefetches the guide slots. Returns false, having
+    /// done nothing, when it cannot; the rows are then drawn one by one.
+    ///
+    /// # Safety
+    /// As for [`fill_rows`]: the block's rows are in bounds of `outs` and ours alone.
+    #[inline(always)]
+    unsafe fn draw_block(
+        &mut self,
+        _table: &LookupView<'_>,
+        _outs: &Outputs<'_>,
+        _block: &mut Block,
+    ) -> bool {
+        false
+    }
 }
 
 /// One block's rows between the stages.
-struct Block {
-    first_row: usize,
+pub(crate) struct Block {
+    pub first_row: usize,
     len: usize,
-    task: [u32; BLOCK],
+    pub task: [u32; BLOCK],
     tag: [u32; BLOCK],
     /// The pending value, then the row's frame of its task.
-    k: [u64; BLOCK],
-    slot: [usize; BLOCK],
+    pub k: [u64; BLOCK],
+    pub slot: [usize; BLOCK],
     lo: [u32; BLOCK],
     hi: [u32; BLOCK],
 }
@@ -94,7 +111,11 @@ pub(crate) unsafe fn fill_rows(
             let len = BLOCK.min(rows.end - first);
             block.first_row = first;
             block.len = len;
-            source.begin_block();
+            source.begin_block(first, len);
+            // SAFETY: the block's rows are ours (the caller's contract).
+            if len == BLOCK && unsafe { source.draw_block(&table, &outs, block) } {
+                continue;
+            }
             for j in 0..len {
                 let i = first + j;
                 let (t, value, tag) = source.draw(i);

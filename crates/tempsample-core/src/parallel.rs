@@ -179,6 +179,12 @@ impl<'a, T> SharedSlice<'a, T> {
         unsafe { self.ptr.add(index).write(value) }
     }
 
+    /// The first element's address, for kernels that write several elements at once (with the
+    /// contract of [`write`](Self::write) for each element they write).
+    pub fn as_mut_ptr(&self) -> *mut T {
+        self.ptr
+    }
+
     /// Reads the value at `index`.
     ///
     /// # Safety

@@ -12,7 +12,7 @@
 //! cryptographic generator, which sampling does not need. Outputs are pinned by value-stability
 //! tests below and in the sampler tests.
 
-const GOLDEN_GAMMA: u64 = 0x9E37_79B9_7F4A_7C15;
+pub(crate) const GOLDEN_GAMMA: u64 = 0x9E37_79B9_7F4A_7C15;
 
 /// Stafford's Mix13, the SplitMix64 output function: a bijection on u64 with full avalanche.
 #[inline(always)]

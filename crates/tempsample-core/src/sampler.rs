@@ -11,11 +11,13 @@ use crate::alias::{AliasTable, AliasView};
 use crate::episodes::EpisodeTable;
 use crate::error::{Result, SampleError};
 use crate::huge_pages::{assume_init_vec, uninit_vec};
-use crate::lookup::{fill_rows, Outputs, RowSource};
+use crate::episodes::LookupView;
+use crate::lookup::{fill_rows, Block, Outputs, RowSource, BLOCK};
 use crate::mixture::{Mixture, MixtureKind};
 use crate::parallel::{for_each_chunk, for_each_range, split, SharedSlice};
 use crate::permutation::FeistelPermutation;
 use crate::rng::{below, stream, CounterRng};
+use crate::simd;
 use std::collections::{BTreeMap, HashMap};
 use std::mem::MaybeUninit;
 use std::sync::{Arc, Mutex};
@@ -62,6 +64,8 @@ pub struct IndexSampler {
     tables: Mutex<HashMap<u64, Arc<AliasTable>>>,
     checkpoints: Mutex<BTreeMap<u64, Arc<Vec<u64>>>>,
     fingerprint: String,
+    /// Use the vector kernels (same values; see `simd`).
+    simd: bool,
 }
 
 impl IndexSampler {
@@ -121,7 +125,14 @@ impl IndexSampler {
             tables: Mutex::new(HashMap::new()),
             checkpoints: Mutex::new(BTreeMap::new()),
             fingerprint,
+            simd: simd::available(),
         })
+    }
+
+    /// Turns the vector kernels off (or back on, where the CPU has them). The stream is the
+    /// same either way; this exists to test and time the two against each other.
+    pub fn set_simd(&mut self, on: bool) {
+        self.simd = on && simd::available();
     }
 
     pub fn table(&self) -> &EpisodeTable {
@@ -188,12 +199,11 @@ impl IndexSampler {
         let shared = SharedSlice::new(out);
         for_each_range(shared.len(), PARALLEL_THRESHOLD, |range| {
             let first = start + range.start as u64;
-            let mut segments = SegmentTables::new(&tables, start, self.segment_size, first);
-            for i in range {
-                let g = start + i as u64;
-                // SAFETY: each index i belongs to exactly one range.
-                unsafe { shared.write(i, self.draw_task(segments.at(g), g) as i64) };
-            }
+            let segments = SegmentTables::new(&tables, start, self.segment_size, first);
+            self.for_each_task(segments, start + range.start as u64, start + range.end as u64, |g, t| {
+                // SAFETY: each index belongs to exactly one range.
+                unsafe { shared.write((g - start) as usize, t as i64) };
+            });
         });
         Ok(())
     }
@@ -233,11 +243,48 @@ impl IndexSampler {
         tables_start: u64,
     ) -> Vec<u64> {
         let mut counts = vec![0u64; self.table.num_tasks()];
-        let mut segments = SegmentTables::new(tables, tables_start, self.segment_size, lo);
-        for g in lo..hi {
-            counts[self.draw_task(segments.at(g), g)] += 1;
-        }
+        let segments = SegmentTables::new(tables, tables_start, self.segment_size, lo);
+        self.for_each_task(segments, lo, hi, |_, t| {
+            // SAFETY: tasks are < num_tasks (one alias column per task).
+            unsafe { *counts.get_unchecked_mut(t) += 1 };
+        });
         counts
+    }
+
+    /// Calls `f(g, task of g)` for g in `lo..hi` in order, `segments` starting at `lo`; whole
+    /// blocks go through the vector kernel where it can.
+    #[inline(always)]
+    fn for_each_task(
+        &self,
+        mut segments: SegmentTables<'_>,
+        lo: u64,
+        hi: u64,
+        mut f: impl FnMut(u64, usize),
+    ) {
+        let mut kernel = Kernel::new(self);
+        let mut tasks = [0u32; simd::ROWS];
+        let mut g = lo;
+        while g < hi {
+            let len = (hi - g).min(simd::ROWS as u64);
+            #[cfg(target_arch = "x86_64")]
+            if len == simd::ROWS as u64 {
+                if let Some(k) = kernel.for_block(&mut segments, g) {
+                    // SAFETY: the kernel is only on when the CPU has its features; its
+                    // tables are the current segment's.
+                    unsafe { simd::draw_tasks_block(k, g, &mut tasks) };
+                    for (j, &t) in tasks.iter().enumerate() {
+                        f(g + j as u64, t as usize);
+                    }
+                    g += len;
+                    continue;
+                }
+            }
+            for g in g..g + len {
+                f(g, self.draw_task(segments.at(g), g));
+            }
+            g += len;
+        }
+        let _ = (&mut kernel, &mut tasks);
     }
 
     /// Per-task cursors (draws of each task before sample `position`).
@@ -357,6 +404,7 @@ impl IndexSampler {
                 let first = start + range.start as u64;
                 let segments = SegmentTables::new(&tables, start, self.segment_size, first);
                 let mut source = UniformFrames {
+                    kernel: Kernel::new(self),
                     segments,
                     start,
                     task_base,
@@ -399,6 +447,9 @@ impl IndexSampler {
             let mut source = PermutedFrames {
                 rng: self.rng,
                 segments: SegmentTables::new(&tables, start, self.segment_size, first),
+                kernel: Kernel::new(self),
+                block_tasks: [0; BLOCK],
+                block_first: usize::MAX,
                 start,
                 task_base: self.task_base,
                 state: chunk_cursors[c]
@@ -439,6 +490,7 @@ impl IndexSampler {
 /// Rows with replacement: the task from the alias table, then a uniform frame of the task.
 /// Fields are copies, so the hot loop keeps them in registers.
 struct UniformFrames<'a> {
+    kernel: Kernel<'a>,
     segments: SegmentTables<'a>,
     start: u64,
     task_base: u64,
@@ -447,6 +499,36 @@ struct UniformFrames<'a> {
 }
 
 impl RowSource for UniformFrames<'_> {
+    #[inline(always)]
+    unsafe fn draw_block(
+        &mut self,
+        table: &LookupView<'_>,
+        outs: &Outputs<'_>,
+        block: &mut Block,
+    ) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            let g0 = self.start + block.first_row as u64;
+            if let Some(kernel) = self.kernel.for_block(&mut self.segments, g0) {
+                // SAFETY: the kernel is only on when the CPU has its features; its tables are
+                // the current segment's; the rows are ours.
+                unsafe {
+                    simd::draw_uniform_block(
+                        kernel,
+                        g0,
+                        outs.task.as_mut_ptr().add(block.first_row),
+                        &mut block.task,
+                        &mut block.k,
+                        &mut block.slot,
+                    )
+                };
+                return true;
+            }
+        }
+        let _ = (table, outs, block);
+        false
+    }
+
     #[inline(always)]
     fn draw(&mut self, i: usize) -> (usize, u64, u32) {
         let g = self.start + i as u64;
@@ -469,6 +551,11 @@ impl RowSource for UniformFrames<'_> {
 struct PermutedFrames<'a> {
     rng: CounterRng,
     segments: SegmentTables<'a>,
+    kernel: Kernel<'a>,
+    /// Tasks of rows `block_first..block_first + BLOCK`, drawn by the kernel; block_first is
+    /// usize::MAX when the current block's tasks are drawn row by row.
+    block_tasks: [u32; BLOCK],
+    block_first: usize,
     start: u64,
     task_base: u64,
     state: Vec<TaskCursor>,
@@ -480,7 +567,13 @@ impl RowSource for PermutedFrames<'_> {
     #[inline(always)]
     fn draw(&mut self, i: usize) -> (usize, u64, u32) {
         let g = self.start + i as u64;
-        let task = self.segments.at(g).draw(CounterRng::at(self.task_base, g)) as usize;
+        let task = if self.block_first != usize::MAX {
+            // SAFETY: begin_block drew the tasks of rows block_first..block_first + BLOCK,
+            // and draw is called for exactly those rows until the next begin_block.
+            unsafe { *self.block_tasks.get_unchecked(i - self.block_first) as usize }
+        } else {
+            self.segments.at(g).draw(CounterRng::at(self.task_base, g)) as usize
+        };
         // SAFETY: task < num_tasks (one alias column per task) and state has num_tasks entries.
         let c = unsafe { self.state.get_unchecked_mut(task) };
         if c.slot == u32::MAX {
@@ -507,10 +600,23 @@ impl RowSource for PermutedFrames<'_> {
     /// Drops the permutations of finished epochs once they pile up (a one-frame task starts
     /// an epoch on every draw): only the tasks' current ones can still be referred to.
     #[inline(always)]
-    fn begin_block(&mut self) {
+    fn begin_block(&mut self, first_row: usize, len: usize) {
         if self.perms.len() > 2 * self.state.len() + 64 {
             self.compact_perms();
         }
+        // A whole block's tasks in one go through the vector kernel, where it can.
+        self.block_first = usize::MAX;
+        #[cfg(target_arch = "x86_64")]
+        if len == BLOCK {
+            let g0 = self.start + first_row as u64;
+            if let Some(kernel) = self.kernel.for_block(&mut self.segments, g0) {
+                // SAFETY: the kernel is only on when the CPU has its features; its tables are
+                // the current segment's.
+                unsafe { simd::draw_tasks_block(kernel, g0, &mut self.block_tasks) };
+                self.block_first = first_row;
+            }
+        }
+        let _ = (first_row, len);
     }
 }
 
@@ -593,6 +699,62 @@ impl<'a> SegmentTables<'a> {
             self.view = self.tables[self.current].view();
         }
         self.view
+    }
+}
+
+/// The vector kernels' tables for the segment being visited (rebuilt when it changes), or
+/// nothing when the kernels are off.
+struct Kernel<'a> {
+    on: bool,
+    task_base: u64,
+    frame_base: u64,
+    task_frames: &'a [u64],
+    lookup: LookupView<'a>,
+    tables: Option<simd::DrawTables>,
+}
+
+impl<'a> Kernel<'a> {
+    fn new(sampler: &'a IndexSampler) -> Self {
+        Self {
+            on: sampler.simd,
+            task_base: sampler.task_base,
+            frame_base: sampler.frame_base,
+            task_frames: sampler.table.task_frames(),
+            lookup: sampler.table.view(),
+            tables: None,
+        }
+    }
+
+    /// The tables for the block of `simd::ROWS` samples from `g0` (the next ones `segments`
+    /// visits), or None when the kernels are off or the block straddles a segment boundary.
+    #[inline(always)]
+    fn for_block(&mut self, segments: &mut SegmentTables<'_>, g0: u64) -> Option<&simd::DrawTables> {
+        if !self.on {
+            return None;
+        }
+        let alias = segments.at(g0);
+        if g0 + (simd::ROWS as u64 - 1) >= segments.limit {
+            return None;
+        }
+        let (alias_columns, alias_len) = alias.raw();
+        if !self.tables.as_ref().is_some_and(|k| k.is_for(alias_columns)) {
+            let (guide_offsets, guide_shift, guide) = self.lookup.guide_parts();
+            // SAFETY: the alias table has one column per task (IndexSampler::new) and the
+            // task tables one entry per task; all outlive this value.
+            self.tables = Some(unsafe {
+                simd::DrawTables::new(
+                    self.task_base,
+                    self.frame_base,
+                    alias_columns,
+                    alias_len,
+                    self.task_frames.as_ptr(),
+                    guide_offsets,
+                    guide_shift,
+                    guide,
+                )
+            });
+        }
+        self.tables.as_ref()
     }
 }
 

@@ -308,3 +308,69 @@ fn frameless_task_cursors() {
     assert_eq!(cursors[2], 0);
     assert_eq!(cursors.iter().sum::<u64>(), 200_000);
 }
+
+/// The vector kernels (where the CPU has them) give exactly the scalar stream: one task and
+/// hundreds, weights with zeros, tasks of more than 2^40 frames (the high words of the 64x64
+/// products), schedule segments that end inside blocks, calls that start and end mid-block, and
+/// calls long enough to run on several threads.
+#[test]
+fn vector_kernels_match_scalar() {
+    if !tempsample_core::simd::available() {
+        eprintln!("no AVX-512 F/DQ here (or TEMPSAMPLE_SIMD=0): only the scalar path runs");
+    }
+    let sched = Schedule::new(ScheduleKind::Cosine, 1.0, 5.0).unwrap();
+    let many_lengths: Vec<i64> = (0..3000).map(|e| 1 + (e * 7919) % 997).collect();
+    let many_tasks: Vec<i64> = (0..3000).map(|e| (e * 31) % 300).collect();
+    let many_weights: Vec<f64> = (0..300).map(|t| ((t % 7) as f64).powi(2)).collect();
+    let mut huge_lengths = vec![u32::MAX as i64 - 3; 300];
+    huge_lengths.extend([5, 9, 1]);
+    let mut huge_tasks = vec![0i64; 300];
+    huge_tasks.extend([1, 1, 2]);
+    let cases: Vec<(&str, EpisodeTable, Mixture, Option<u64>)> = vec![
+        (
+            "three tasks, segments of 50",
+            table(),
+            Mixture::temperature(&[3000.0, 50.0, 50.0], sched, None).unwrap(),
+            Some(50),
+        ),
+        (
+            "one task",
+            EpisodeTable::new(&[100; 40], &[0; 40], None).unwrap(),
+            Mixture::proportional(&[4000.0]).unwrap(),
+            None,
+        ),
+        (
+            "300 tasks, zero weights",
+            EpisodeTable::new(&many_lengths, &many_tasks, None).unwrap(),
+            Mixture::weights(&many_weights).unwrap(),
+            Some(1000),
+        ),
+        (
+            "2^40-frame task",
+            EpisodeTable::new(&huge_lengths, &huge_tasks, None).unwrap(),
+            Mixture::weights(&[5.0, 1.0, 1.0]).unwrap(),
+            None,
+        ),
+    ];
+    for (name, table, mixture, segment_size) in cases {
+        for replacement in [true, false] {
+            let config = SamplerConfig {
+                total_samples: 1 << 20,
+                seed: 11,
+                replacement,
+                segment_size,
+            };
+            let fast = IndexSampler::new(table.clone(), mixture.clone(), config.clone()).unwrap();
+            let mut plain = IndexSampler::new(table.clone(), mixture.clone(), config).unwrap();
+            plain.set_simd(false);
+            for (start, count) in [(0u64, 32usize), (5, 1000), (777, 150_001)] {
+                let a = fast.sample_vecs(start, count).unwrap();
+                let b = plain.sample_vecs(start, count).unwrap();
+                assert!(a == b, "{name}, replacement={replacement}, {start}+{count}");
+                let mut tasks = vec![0i64; count];
+                fast.sample_tasks(start, &mut tasks).unwrap();
+                assert_eq!(tasks, a[0], "{name}: sample_tasks");
+            }
+        }
+    }
+}

@@ -1,0 +1,399 @@
+//! AVX-512 versions of the sampler's draw loops, bit-identical to the scalar code.
+//!
+//! A block of 32 rows draws 64 random numbers (two `mix64` each), maps them through the alias
+//! table and the task sizes, and computes the guide slots: about 50 scalar instructions a row,
+//! with gathers of tiny tables in between. In 8-lane vectors that is a few instructions a row.
+//! Everything is integer arithmetic, so the vector code computes exactly the scalar values (64x64
+//! -> 128 products are assembled from 32x32 -> 64 ones); tests compare the two on every path.
+//!
+//! The kernels are chosen at run time: the CPU must have AVX-512 F and DQ (`vpmullq`), and the
+//! environment variable `TEMPSAMPLE_SIMD=0` turns them off (for A/B timings and debugging).
+
+/// Whether the AVX-512 kernels may run on this CPU (and are not turned off).
+pub fn available() -> bool {
+    static AVAILABLE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *AVAILABLE.get_or_init(|| {
+        let allowed = std::env::var("TEMPSAMPLE_SIMD").map_or(true, |v| v.trim() != "0");
+        allowed && detected()
+    })
+}
+
+#[cfg(target_arch = "x86_64")]
+fn detected() -> bool {
+    std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512dq")
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn detected() -> bool {
+    false
+}
+
+/// Rows per call of the block kernels: 4 vectors of 8 (the lookup pipeline's block).
+pub(crate) const ROWS: usize = 32;
+
+/// Tasks up to which the per-task tables live in vector registers (two of 8 lanes each) and a
+/// lookup is one `vpermt2q`; beyond it the kernels gather from memory (about ten uops each).
+pub(crate) const REGISTER_TASKS: usize = 16;
+
+/// What the block kernels read: the streams' bases and plain pointers into tables that
+/// outlive the kernel calls.
+pub(crate) struct DrawTables {
+    /// Weyl-sequence starts of the task and frame streams (see `CounterRng::base`).
+    pub task_base: u64,
+    pub frame_base: u64,
+    /// The alias table: `alias_len` pairs of u64 (threshold, own | alias << 32).
+    pub alias_columns: *const u64,
+    pub alias_len: u64,
+    /// Per task (`alias_len` of them): frames, guide offset, guide shift.
+    pub task_frames: *const u64,
+    pub guide_offsets: *const usize,
+    pub guide_shift: *const u32,
+    pub guide: *const u32,
+    /// The same per-task values as 16-entry arrays when there are at most 16 tasks.
+    small: Option<Box<SmallTables>>,
+}
+
+#[repr(C, align(64))]
+struct SmallTables {
+    threshold: [u64; REGISTER_TASKS],
+    own_alias: [u64; REGISTER_TASKS],
+    frames: [u64; REGISTER_TASKS],
+    offset: [u64; REGISTER_TASKS],
+    shift: [u64; REGISTER_TASKS],
+}
+
+impl DrawTables {
+    /// # Safety
+    /// `alias_columns` holds `alias_len` columns; `task_frames`, `guide_offsets` and
+    /// `guide_shift` have `alias_len` entries each (one per task); all outlive the value.
+    #[allow(clippy::too_many_arguments)]
+    pub unsafe fn new(
+        task_base: u64,
+        frame_base: u64,
+        alias_columns: *const u64,
+        alias_len: u64,
+        task_frames: *const u64,
+        guide_offsets: *const usize,
+        guide_shift: *const u32,
+        guide: *const u32,
+    ) -> Self {
+        let m = alias_len as usize;
+        let small = (m <= REGISTER_TASKS).then(|| {
+            let mut s = Box::new(SmallTables {
+                threshold: [0; REGISTER_TASKS],
+                own_alias: [0; REGISTER_TASKS],
+                frames: [0; REGISTER_TASKS],
+                offset: [0; REGISTER_TASKS],
+                shift: [0; REGISTER_TASKS],
+            });
+            for i in 0..m {
+                // SAFETY: i < alias_len = the length of every table (the contract).
+                unsafe {
+                    s.threshold[i] = *alias_columns.add(2 * i);
+                    s.own_alias[i] = *alias_columns.add(2 * i + 1);
+                    s.frames[i] = *task_frames.add(i);
+                    s.offset[i] = *guide_offsets.add(i) as u64;
+                    s.shift[i] = *guide_shift.add(i) as u64;
+                }
+            }
+            s
+        });
+        Self {
+            task_base,
+            frame_base,
+            alias_columns,
+            alias_len,
+            task_frames,
+            guide_offsets,
+            guide_shift,
+            guide,
+            small,
+        }
+    }
+
+    /// Whether this table is the one for `alias_columns` (the alias table of a segment).
+    pub fn is_for(&self, alias_columns: *const u64) -> bool {
+        std::ptr::eq(self.alias_columns, alias_columns)
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+pub(crate) use x86::{draw_tasks_block, draw_uniform_block};
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::{DrawTables, SmallTables, ROWS};
+    use crate::rng::GOLDEN_GAMMA;
+    use core::arch::x86_64::*;
+
+    const LANES: usize = 8;
+
+    /// `mix64` of each lane.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512dq")]
+    fn mix64(z: __m512i) -> __m512i {
+        let z = _mm512_xor_si512(z, _mm512_srli_epi64::<30>(z));
+        let z = _mm512_mullo_epi64(z, _mm512_set1_epi64(0xBF58_476D_1CE4_E5B9u64 as i64));
+        let z = _mm512_xor_si512(z, _mm512_srli_epi64::<27>(z));
+        let z = _mm512_mullo_epi64(z, _mm512_set1_epi64(0x94D0_49BB_1331_11EBu64 as i64));
+        _mm512_xor_si512(z, _mm512_srli_epi64::<31>(z))
+    }
+
+    /// The high 64 bits of each lane's 64x64 product, from four 32x32 -> 64 products.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512dq")]
+    fn mul_hi(x: __m512i, y: __m512i) -> __m512i {
+        let low32 = _mm512_set1_epi64(0xFFFF_FFFF);
+        // The high halves moved down by a dword swap, not a shift: `vpmuludq` reads only the
+        // low dword of each lane. (Written with shifts, LLVM recognises a 64x64 -> 128 multiply
+        // and lowers it to eight scalar `mul`s.)
+        let (xh, yh) = (
+            _mm512_shuffle_epi32::<0b10_11_00_01>(x),
+            _mm512_shuffle_epi32::<0b10_11_00_01>(y),
+        );
+        let ll = _mm512_mul_epu32(x, y);
+        let lh = _mm512_mul_epu32(x, yh);
+        let hl = _mm512_mul_epu32(xh, y);
+        let hh = _mm512_mul_epu32(xh, yh);
+        // The middle column: at most 3 * (2^32 - 1), no overflow.
+        let mid = _mm512_add_epi64(
+            _mm512_add_epi64(_mm512_srli_epi64::<32>(ll), _mm512_and_si512(lh, low32)),
+            _mm512_and_si512(hl, low32),
+        );
+        _mm512_add_epi64(
+            _mm512_add_epi64(hh, _mm512_srli_epi64::<32>(mid)),
+            _mm512_add_epi64(_mm512_srli_epi64::<32>(lh), _mm512_srli_epi64::<32>(hl)),
+        )
+    }
+
+    /// Per-lane reads of the per-task tables (and of the alias columns, one per task).
+    trait TaskTables {
+        /// (threshold, own | alias << 32) of each lane's column.
+        unsafe fn column(&self, column: __m512i) -> (__m512i, __m512i);
+        /// (frames, guide offset, guide shift) of each lane's task.
+        unsafe fn task(&self, task: __m512i) -> (__m512i, __m512i, __m512i);
+    }
+
+    /// Gathers from the tables in memory.
+    struct Gathered<'a>(&'a DrawTables);
+
+    impl TaskTables for Gathered<'_> {
+        #[inline]
+        #[target_feature(enable = "avx512f,avx512dq")]
+        unsafe fn column(&self, column: __m512i) -> (__m512i, __m512i) {
+            let pair = _mm512_slli_epi64::<1>(column);
+            let base = self.0.alias_columns as *const i64;
+            // SAFETY: column < alias_len, so both words of the column are in the table.
+            unsafe {
+                (
+                    _mm512_i64gather_epi64::<8>(pair, base),
+                    _mm512_i64gather_epi64::<8>(pair, base.add(1)),
+                )
+            }
+        }
+
+        #[inline]
+        #[target_feature(enable = "avx512f,avx512dq")]
+        unsafe fn task(&self, task: __m512i) -> (__m512i, __m512i, __m512i) {
+            let t = self.0;
+            // SAFETY: task < alias_len = the tables' length.
+            unsafe {
+                (
+                    _mm512_i64gather_epi64::<8>(task, t.task_frames as *const i64),
+                    _mm512_i64gather_epi64::<8>(task, t.guide_offsets as *const i64),
+                    _mm512_cvtepu32_epi64(_mm512_i64gather_epi32::<4>(
+                        task,
+                        t.guide_shift as *const i32,
+                    )),
+                )
+            }
+        }
+    }
+
+    /// The tables in registers (at most 16 tasks): a lookup is one two-register permute.
+    struct InRegisters {
+        threshold: [__m512i; 2],
+        own_alias: [__m512i; 2],
+        frames: [__m512i; 2],
+        offset: [__m512i; 2],
+        shift: [__m512i; 2],
+    }
+
+    impl InRegisters {
+        #[inline]
+        #[target_feature(enable = "avx512f,avx512dq")]
+        fn load(s: &SmallTables) -> Self {
+            // SAFETY: each array has 16 entries, read as two vectors of 8.
+            let two = |a: &[u64; 16]| unsafe {
+                [
+                    _mm512_loadu_si512(a.as_ptr() as *const __m512i),
+                    _mm512_loadu_si512(a.as_ptr().add(8) as *const __m512i),
+                ]
+            };
+            Self {
+                threshold: two(&s.threshold),
+                own_alias: two(&s.own_alias),
+                frames: two(&s.frames),
+                offset: two(&s.offset),
+                shift: two(&s.shift),
+            }
+        }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512dq")]
+    fn pick(table: &[__m512i; 2], index: __m512i) -> __m512i {
+        _mm512_permutex2var_epi64(table[0], index, table[1])
+    }
+
+    impl TaskTables for InRegisters {
+        #[inline]
+        #[target_feature(enable = "avx512f,avx512dq")]
+        unsafe fn column(&self, column: __m512i) -> (__m512i, __m512i) {
+            (pick(&self.threshold, column), pick(&self.own_alias, column))
+        }
+
+        #[inline]
+        #[target_feature(enable = "avx512f,avx512dq")]
+        unsafe fn task(&self, task: __m512i) -> (__m512i, __m512i, __m512i) {
+            (
+                pick(&self.frames, task),
+                pick(&self.offset, task),
+                pick(&self.shift, task),
+            )
+        }
+    }
+
+    /// The alias draw (`AliasView::draw`) of each lane's uniform value.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512dq")]
+    unsafe fn alias_draw(tables: &impl TaskTables, m: __m512i, x: __m512i) -> __m512i {
+        let column = mul_hi(x, m);
+        let fraction = _mm512_mullo_epi64(x, m);
+        // SAFETY: column < m = alias_len.
+        let (threshold, own_alias) = unsafe { tables.column(column) };
+        let keep = _mm512_cmplt_epu64_mask(fraction, threshold);
+        // Little-endian (x86): `own` is the low half of the column's second word.
+        let own = _mm512_and_si512(own_alias, _mm512_set1_epi64(0xFFFF_FFFF));
+        let alias = _mm512_srli_epi64::<32>(own_alias);
+        _mm512_mask_blend_epi64(keep, alias, own)
+    }
+
+    /// Each lane's Weyl-sequence value for counters g0 + lane (`CounterRng::at` before mixing).
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512dq")]
+    fn weyl(base: u64, g0: u64) -> __m512i {
+        let first = base.wrapping_add(g0.wrapping_add(1).wrapping_mul(GOLDEN_GAMMA));
+        let lanes = _mm512_mullo_epi64(
+            _mm512_set_epi64(7, 6, 5, 4, 3, 2, 1, 0),
+            _mm512_set1_epi64(GOLDEN_GAMMA as i64),
+        );
+        _mm512_add_epi64(_mm512_set1_epi64(first as i64), lanes)
+    }
+
+    /// Tasks of samples `g0..g0 + ROWS` (`AliasView::draw` of the task stream).
+    ///
+    /// # Safety
+    /// The CPU has AVX-512 F and DQ; `t` satisfies [`DrawTables::new`]'s contract.
+    #[target_feature(enable = "avx512f,avx512dq")]
+    pub(crate) unsafe fn draw_tasks_block(t: &DrawTables, g0: u64, tasks: &mut [u32; ROWS]) {
+        // SAFETY: the caller's contract, passed on.
+        unsafe {
+            match &t.small {
+                Some(small) => tasks_block(t, &InRegisters::load(small), g0, tasks),
+                None => tasks_block(t, &Gathered(t), g0, tasks),
+            }
+        }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512dq")]
+    unsafe fn tasks_block(
+        t: &DrawTables,
+        lookups: &impl TaskTables,
+        g0: u64,
+        tasks: &mut [u32; ROWS],
+    ) {
+        let step = _mm512_set1_epi64(GOLDEN_GAMMA.wrapping_mul(LANES as u64) as i64);
+        let m = _mm512_set1_epi64(t.alias_len as i64);
+        let mut w = weyl(t.task_base, g0);
+        for v in 0..ROWS / LANES {
+            // SAFETY: as in `uniform_block`.
+            unsafe {
+                let task = alias_draw(lookups, m, mix64(w));
+                _mm256_storeu_si256(
+                    tasks.as_mut_ptr().add(v * LANES) as *mut __m256i,
+                    _mm512_cvtepi64_epi32(task),
+                );
+            }
+            w = _mm512_add_epi64(w, step);
+        }
+    }
+
+    /// Rows of samples `g0..g0 + ROWS` with replacement (`UniformFrames::draw`, then
+    /// `guide_slot`): tasks into `task_out[0..ROWS]` (as i64) and `tasks`, frames of the task
+    /// into `frames`, guide slots into `slots`, each slot's guide word prefetched.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512 F and DQ; `t` satisfies [`DrawTables::new`]'s contract; `task_out`
+    /// is valid for `ROWS` writes.
+    #[target_feature(enable = "avx512f,avx512dq")]
+    pub(crate) unsafe fn draw_uniform_block(
+        t: &DrawTables,
+        g0: u64,
+        task_out: *mut i64,
+        tasks: &mut [u32; ROWS],
+        frames: &mut [u64; ROWS],
+        slots: &mut [usize; ROWS],
+    ) {
+        // SAFETY: the caller's contract, passed on.
+        unsafe {
+            match &t.small {
+                Some(small) => {
+                    uniform_block(t, &InRegisters::load(small), g0, task_out, tasks, frames, slots)
+                }
+                None => uniform_block(t, &Gathered(t), g0, task_out, tasks, frames, slots),
+            }
+        }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512dq")]
+    unsafe fn uniform_block(
+        t: &DrawTables,
+        lookups: &impl TaskTables,
+        g0: u64,
+        task_out: *mut i64,
+        tasks: &mut [u32; ROWS],
+        frames: &mut [u64; ROWS],
+        slots: &mut [usize; ROWS],
+    ) {
+        let step = _mm512_set1_epi64(GOLDEN_GAMMA.wrapping_mul(LANES as u64) as i64);
+        let m = _mm512_set1_epi64(t.alias_len as i64);
+        let mut wt = weyl(t.task_base, g0);
+        let mut wf = weyl(t.frame_base, g0);
+        for v in 0..ROWS / LANES {
+            // SAFETY (lookups, stores): tasks are < alias_len, the tables have one entry per
+            // task, and lanes v*8..v*8+8 are inside the 32-entry arrays and `task_out`.
+            unsafe {
+                let task = alias_draw(lookups, m, mix64(wt));
+                let (n, offset, shift) = lookups.task(task);
+                let k = mul_hi(mix64(wf), n);
+                let slot = _mm512_add_epi64(offset, _mm512_srlv_epi64(k, shift));
+                _mm512_storeu_si512(task_out.add(v * LANES) as *mut __m512i, task);
+                _mm256_storeu_si256(
+                    tasks.as_mut_ptr().add(v * LANES) as *mut __m256i,
+                    _mm512_cvtepi64_epi32(task),
+                );
+                _mm512_storeu_si512(frames.as_mut_ptr().add(v * LANES) as *mut __m512i, k);
+                _mm512_storeu_si512(slots.as_mut_ptr().add(v * LANES) as *mut __m512i, slot);
+            }
+            wt = _mm512_add_epi64(wt, step);
+            wf = _mm512_add_epi64(wf, step);
+        }
+        for &slot in slots.iter() {
+            // A prefetch never faults, whatever the address.
+            _mm_prefetch::<_MM_HINT_T0>(t.guide.wrapping_add(slot) as *const i8);
+        }
+    }
+}
