@@ -35,7 +35,10 @@ impl AliasView<'_> {
     /// for vector kernels.
     #[inline(always)]
     pub(crate) fn raw(&self) -> (*const u64, u64) {
-        (self.columns.as_ptr() as *const u64, self.columns.len() as u64)
+        (
+            self.columns.as_ptr() as *const u64,
+            self.columns.len() as u64,
+        )
     }
 
     /// The outcome for one uniform u64 (see [`AliasTable::draw`]).

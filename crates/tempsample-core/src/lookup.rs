@@ -52,6 +52,13 @@ pub(crate) trait RowSource {
     ) -> bool {
         false
     }
+    /// Turns a whole drawn block's pending values into frames at once, if the source can:
+    /// sets `block.k` to `frame(k, tag)` and `block.slot` to the guide slots, prefetched.
+    /// Returns false, having done nothing, when it cannot.
+    #[inline(always)]
+    fn frames_block(&mut self, _block: &mut Block) -> bool {
+        false
+    }
 }
 
 /// One block's rows between the stages.
@@ -59,7 +66,7 @@ pub(crate) struct Block {
     pub first_row: usize,
     len: usize,
     pub task: [u32; BLOCK],
-    tag: [u32; BLOCK],
+    pub tag: [u32; BLOCK],
     /// The pending value, then the row's frame of its task.
     pub k: [u64; BLOCK],
     pub slot: [usize; BLOCK],
@@ -124,6 +131,9 @@ pub(crate) unsafe fn fill_rows(
                 block.task[j] = t as u32;
                 block.k[j] = value;
                 block.tag[j] = tag;
+            }
+            if len == BLOCK && source.frames_block(block) {
+                continue;
             }
             for j in 0..len {
                 let t = block.task[j] as usize;

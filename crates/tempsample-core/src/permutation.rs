@@ -9,21 +9,38 @@
 //! a branch the CPU cannot predict, which cost more than the permutation itself.
 
 const ROUNDS: usize = 4;
+/// The round function's odd multiplier.
+const MULTIPLIER: u64 = 0x9E37_79B9_7F4A_7C15;
 
+/// Laid out as u64 words (`repr(C)`) so the vector kernel can gather fields by offset.
 #[derive(Clone, Debug)]
+#[repr(C)]
 pub struct FeistelPermutation {
     n: u64,
     /// k: the low half of an input is `x mod 2^k`, the high half `x >> k`.
-    shift: u32,
+    shift: u64,
     /// Moduli of the two halves: a = 2^k, b = ceil(n / a).
-    a: u64,
     b: u64,
+    keys: [u64; ROUNDS],
+    a: u64,
     /// (64 - k) mod 64: the top k bits of a hash are `h >> top_shift` (for k = 0 the shift is 0
     /// and the mask by a - 1 = 0 discards the value anyway).
-    top_shift: u32,
-    keys: [u64; ROUNDS],
+    top_shift: u64,
     /// `keys[i] >> 32`, precomputed off the rounds' dependency chain.
     key_hi: [u64; ROUNDS],
+}
+
+/// Word offsets of the fields the vector kernel reads, and the struct's size in words.
+pub(crate) mod layout {
+    use super::FeistelPermutation;
+    use std::mem::{offset_of, size_of};
+    pub const WORDS: usize = size_of::<FeistelPermutation>() / 8;
+    pub const N: usize = offset_of!(FeistelPermutation, n) / 8;
+    pub const SHIFT: usize = offset_of!(FeistelPermutation, shift) / 8;
+    pub const B: usize = offset_of!(FeistelPermutation, b) / 8;
+    pub const KEYS: usize = offset_of!(FeistelPermutation, keys) / 8;
+    pub const ROUNDS: usize = super::ROUNDS;
+    pub const MULTIPLIER: u64 = super::MULTIPLIER;
 }
 
 /// `h * m / 2^64`: maps a well-mixed 64-bit hash onto `0..m`.
@@ -37,7 +54,7 @@ fn scale(h: u64, m: u64) -> u64 {
 fn round_function(x: u64, key: u64, key_hi: u64) -> u64 {
     // The top bits of a product with an odd constant depend on every bit of the (keyed) input;
     // `scale` reads the top bits. One multiply per round, a bijection by construction anyway.
-    ((x ^ key).wrapping_add(key_hi)).wrapping_mul(0x9E37_79B9_7F4A_7C15)
+    ((x ^ key).wrapping_add(key_hi)).wrapping_mul(MULTIPLIER)
 }
 
 impl FeistelPermutation {
@@ -63,10 +80,10 @@ impl FeistelPermutation {
         }
         Self {
             n,
-            shift,
+            shift: shift as u64,
             a,
             b,
-            top_shift: (64 - shift) % 64,
+            top_shift: ((64 - shift) % 64) as u64,
             keys,
             key_hi: keys.map(|k| k >> 32),
         }

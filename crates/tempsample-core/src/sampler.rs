@@ -9,9 +9,9 @@
 
 use crate::alias::{AliasTable, AliasView};
 use crate::episodes::EpisodeTable;
+use crate::episodes::LookupView;
 use crate::error::{Result, SampleError};
 use crate::huge_pages::{assume_init_vec, uninit_vec};
-use crate::episodes::LookupView;
 use crate::lookup::{fill_rows, Block, Outputs, RowSource, BLOCK};
 use crate::mixture::{Mixture, MixtureKind};
 use crate::parallel::{for_each_chunk, for_each_range, split, SharedSlice};
@@ -200,10 +200,15 @@ impl IndexSampler {
         for_each_range(shared.len(), PARALLEL_THRESHOLD, |range| {
             let first = start + range.start as u64;
             let segments = SegmentTables::new(&tables, start, self.segment_size, first);
-            self.for_each_task(segments, start + range.start as u64, start + range.end as u64, |g, t| {
-                // SAFETY: each index belongs to exactly one range.
-                unsafe { shared.write((g - start) as usize, t as i64) };
-            });
+            self.for_each_task(
+                segments,
+                start + range.start as u64,
+                start + range.end as u64,
+                |g, t| {
+                    // SAFETY: each index belongs to exactly one range.
+                    unsafe { shared.write((g - start) as usize, t as i64) };
+                },
+            );
         });
         Ok(())
     }
@@ -592,6 +597,29 @@ impl RowSource for PermutedFrames<'_> {
     }
 
     #[inline(always)]
+    fn frames_block(&mut self, block: &mut Block) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        if let Some(kernel) = &self.kernel.tables {
+            // SAFETY: the kernel is only built when the CPU has its features; its task tables
+            // hold every task (they do not depend on the segment); tags index `perms` and
+            // positions are below their permutation's length (draw).
+            unsafe {
+                simd::permuted_frames_block(
+                    kernel,
+                    &self.perms,
+                    &block.task,
+                    &block.tag,
+                    &mut block.k,
+                    &mut block.slot,
+                )
+            };
+            return true;
+        }
+        let _ = block;
+        false
+    }
+
+    #[inline(always)]
     fn frame(&self, position: u64, slot: u32) -> u64 {
         // SAFETY: slots handed out by draw index pushed permutations.
         unsafe { self.perms.get_unchecked(slot as usize) }.apply(position)
@@ -728,7 +756,11 @@ impl<'a> Kernel<'a> {
     /// The tables for the block of `simd::ROWS` samples from `g0` (the next ones `segments`
     /// visits), or None when the kernels are off or the block straddles a segment boundary.
     #[inline(always)]
-    fn for_block(&mut self, segments: &mut SegmentTables<'_>, g0: u64) -> Option<&simd::DrawTables> {
+    fn for_block(
+        &mut self,
+        segments: &mut SegmentTables<'_>,
+        g0: u64,
+    ) -> Option<&simd::DrawTables> {
         if !self.on {
             return None;
         }
@@ -737,7 +769,11 @@ impl<'a> Kernel<'a> {
             return None;
         }
         let (alias_columns, alias_len) = alias.raw();
-        if !self.tables.as_ref().is_some_and(|k| k.is_for(alias_columns)) {
+        if !self
+            .tables
+            .as_ref()
+            .is_some_and(|k| k.is_for(alias_columns))
+        {
             let (guide_offsets, guide_shift, guide) = self.lookup.guide_parts();
             // SAFETY: the alias table has one column per task (IndexSampler::new) and the
             // task tables one entry per task; all outlive this value.

@@ -20,7 +20,8 @@ pub fn available() -> bool {
 
 #[cfg(target_arch = "x86_64")]
 fn detected() -> bool {
-    std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512dq")
+    std::arch::is_x86_feature_detected!("avx512f")
+        && std::arch::is_x86_feature_detected!("avx512dq")
 }
 
 #[cfg(not(target_arch = "x86_64"))]
@@ -118,11 +119,12 @@ impl DrawTables {
 }
 
 #[cfg(target_arch = "x86_64")]
-pub(crate) use x86::{draw_tasks_block, draw_uniform_block};
+pub(crate) use x86::{draw_tasks_block, draw_uniform_block, permuted_frames_block};
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use super::{DrawTables, SmallTables, ROWS};
+    use crate::permutation::{layout, FeistelPermutation};
     use crate::rng::GOLDEN_GAMMA;
     use core::arch::x86_64::*;
 
@@ -172,6 +174,8 @@ mod x86 {
         unsafe fn column(&self, column: __m512i) -> (__m512i, __m512i);
         /// (frames, guide offset, guide shift) of each lane's task.
         unsafe fn task(&self, task: __m512i) -> (__m512i, __m512i, __m512i);
+        /// (guide offset, guide shift) of each lane's task.
+        unsafe fn guide(&self, task: __m512i) -> (__m512i, __m512i);
     }
 
     /// Gathers from the tables in memory.
@@ -200,6 +204,22 @@ mod x86 {
             unsafe {
                 (
                     _mm512_i64gather_epi64::<8>(task, t.task_frames as *const i64),
+                    _mm512_i64gather_epi64::<8>(task, t.guide_offsets as *const i64),
+                    _mm512_cvtepu32_epi64(_mm512_i64gather_epi32::<4>(
+                        task,
+                        t.guide_shift as *const i32,
+                    )),
+                )
+            }
+        }
+
+        #[inline]
+        #[target_feature(enable = "avx512f,avx512dq")]
+        unsafe fn guide(&self, task: __m512i) -> (__m512i, __m512i) {
+            let t = self.0;
+            // SAFETY: task < alias_len = the tables' length.
+            unsafe {
+                (
                     _mm512_i64gather_epi64::<8>(task, t.guide_offsets as *const i64),
                     _mm512_cvtepu32_epi64(_mm512_i64gather_epi32::<4>(
                         task,
@@ -261,6 +281,12 @@ mod x86 {
                 pick(&self.offset, task),
                 pick(&self.shift, task),
             )
+        }
+
+        #[inline]
+        #[target_feature(enable = "avx512f,avx512dq")]
+        unsafe fn guide(&self, task: __m512i) -> (__m512i, __m512i) {
+            (pick(&self.offset, task), pick(&self.shift, task))
         }
     }
 
@@ -349,9 +375,15 @@ mod x86 {
         // SAFETY: the caller's contract, passed on.
         unsafe {
             match &t.small {
-                Some(small) => {
-                    uniform_block(t, &InRegisters::load(small), g0, task_out, tasks, frames, slots)
-                }
+                Some(small) => uniform_block(
+                    t,
+                    &InRegisters::load(small),
+                    g0,
+                    task_out,
+                    tasks,
+                    frames,
+                    slots,
+                ),
                 None => uniform_block(t, &Gathered(t), g0, task_out, tasks, frames, slots),
             }
         }
@@ -390,6 +422,124 @@ mod x86 {
             }
             wt = _mm512_add_epi64(wt, step);
             wf = _mm512_add_epi64(wf, step);
+        }
+        for &slot in slots.iter() {
+            // A prefetch never faults, whatever the address.
+            _mm_prefetch::<_MM_HINT_T0>(t.guide.wrapping_add(slot) as *const i8);
+        }
+    }
+
+    /// `FeistelPermutation::apply` of each lane: permutation `perm`'s image of `position`.
+    /// Lanes that leave the range walk the cycle, as in the scalar code, until all are in.
+    ///
+    /// # Safety
+    /// Each lane's `perm` indexes a permutation of `perms`, and its position is below its n.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512dq")]
+    unsafe fn permute(perms: *const i64, perm: __m512i, position: __m512i) -> __m512i {
+        let words = _mm512_mullo_epi64(perm, _mm512_set1_epi64(layout::WORDS as i64));
+        // SAFETY: the fields of permutation `perm` (the contract).
+        let field = |offset: usize| unsafe {
+            _mm512_i64gather_epi64::<8>(words, perms.wrapping_add(offset))
+        };
+        let n = field(layout::N);
+        let shift = field(layout::SHIFT);
+        let b = field(layout::B);
+        let keys: [__m512i; layout::ROUNDS] = std::array::from_fn(|i| field(layout::KEYS + i));
+        let one = _mm512_set1_epi64(1);
+        let a_mask = _mm512_sub_epi64(_mm512_sllv_epi64(one, shift), one);
+        let top_shift = _mm512_and_si512(
+            _mm512_sub_epi64(_mm512_set1_epi64(64), shift),
+            _mm512_set1_epi64(63),
+        );
+        let multiplier = _mm512_set1_epi64(layout::MULTIPLIER as i64);
+        let encrypt = |x: __m512i| {
+            let mut left = _mm512_and_si512(x, a_mask);
+            let mut right = _mm512_srlv_epi64(x, shift);
+            for (i, &key) in keys.iter().enumerate() {
+                let h = _mm512_mullo_epi64(
+                    _mm512_add_epi64(_mm512_xor_si512(right, key), _mm512_srli_epi64::<32>(key)),
+                    multiplier,
+                );
+                let next = if i % 2 == 0 {
+                    _mm512_and_si512(
+                        _mm512_add_epi64(left, _mm512_srlv_epi64(h, top_shift)),
+                        a_mask,
+                    )
+                } else {
+                    let sum = _mm512_add_epi64(left, mul_hi(h, b));
+                    let wrap = _mm512_cmpge_epu64_mask(sum, b);
+                    _mm512_mask_sub_epi64(sum, wrap, sum, b)
+                };
+                left = right;
+                right = next;
+            }
+            _mm512_or_si512(left, _mm512_sllv_epi64(right, shift))
+        };
+        let mut x = encrypt(position);
+        let mut out = _mm512_cmpge_epu64_mask(x, n);
+        while out != 0 {
+            x = _mm512_mask_mov_epi64(x, out, encrypt(x));
+            out &= _mm512_cmpge_epu64_mask(x, n);
+        }
+        x
+    }
+
+    /// `PermutedFrames::frame` of each row of a block, then its guide slot (prefetched): the
+    /// rows' permutation indices are `perm`, their positions `k`, which become the frames.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512 F and DQ; `t` satisfies [`DrawTables::new`]'s contract; each row's
+    /// `perm` indexes a permutation in `perms`, its task is below `t.alias_len`, and its
+    /// position is below its permutation's length.
+    #[target_feature(enable = "avx512f,avx512dq")]
+    pub(crate) unsafe fn permuted_frames_block(
+        t: &DrawTables,
+        perms: &[FeistelPermutation],
+        tasks: &[u32; ROWS],
+        perm: &[u32; ROWS],
+        k: &mut [u64; ROWS],
+        slots: &mut [usize; ROWS],
+    ) {
+        // SAFETY: the caller's contract, passed on.
+        unsafe {
+            match &t.small {
+                Some(small) => {
+                    permuted_block(t, &InRegisters::load(small), perms, tasks, perm, k, slots)
+                }
+                None => permuted_block(t, &Gathered(t), perms, tasks, perm, k, slots),
+            }
+        }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512dq")]
+    unsafe fn permuted_block(
+        t: &DrawTables,
+        lookups: &impl TaskTables,
+        perms: &[FeistelPermutation],
+        tasks: &[u32; ROWS],
+        perm: &[u32; ROWS],
+        k: &mut [u64; ROWS],
+        slots: &mut [usize; ROWS],
+    ) {
+        let base = perms.as_ptr() as *const i64;
+        for v in 0..ROWS / LANES {
+            // SAFETY: lanes v*8..v*8+8 of the 32-entry arrays; the rest is the contract.
+            unsafe {
+                let load32 = |a: &[u32; ROWS]| {
+                    _mm512_cvtepu32_epi64(_mm256_loadu_si256(
+                        a.as_ptr().add(v * LANES) as *const __m256i
+                    ))
+                };
+                let task = load32(tasks);
+                let position = _mm512_loadu_si512(k.as_ptr().add(v * LANES) as *const __m512i);
+                let frame = permute(base, load32(perm), position);
+                let (offset, shift) = lookups.guide(task);
+                let slot = _mm512_add_epi64(offset, _mm512_srlv_epi64(frame, shift));
+                _mm512_storeu_si512(k.as_mut_ptr().add(v * LANES) as *mut __m512i, frame);
+                _mm512_storeu_si512(slots.as_mut_ptr().add(v * LANES) as *mut __m512i, slot);
+            }
         }
         for &slot in slots.iter() {
             // A prefetch never faults, whatever the address.
