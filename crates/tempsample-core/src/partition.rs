@@ -14,7 +14,7 @@ pub fn rank_slice(step: u64, global_batch: u64, world_size: u64, rank: u64) -> R
             "rank {rank} is not in [0, world_size = {world_size})"
         )));
     }
-    if global_batch == 0 || global_batch % world_size != 0 {
+    if global_batch == 0 || !global_batch.is_multiple_of(world_size) {
         return Err(SampleError::InvalidArgument(format!(
             "global batch size {global_batch} is not a positive multiple of world_size \
              {world_size}"

@@ -45,7 +45,7 @@ pub fn encode_header(schema: &Schema, num_frames: u64, shard: usize) -> (Vec<u8>
         at += bytes;
     }
     let mut text = serde_json::to_vec(&Value::Object(map)).expect("header serialises");
-    while (8 + text.len()) % 8 != 0 {
+    while !(8 + text.len()).is_multiple_of(8) {
         text.push(b' ');
     }
     let mut out = (text.len() as u64).to_le_bytes().to_vec();
