@@ -4,7 +4,8 @@
         --frames 1e7 --episodes 1e5 --rounds 5
 
 Each side is a directory put first on PYTHONPATH (a checkout's `python/` with its built
-`_core` extension). Every round runs A then B in fresh processes; each process times
+`_core` extension), plus optional environment settings: `--a python --a-env TEMPSAMPLE_SIMD=0
+--b python` times one build's scalar path against its vector kernels. Every round runs A then B in fresh processes; each process times
 `IndexSampler.sample(start, 10**6)` with and without replacement, into fresh arrays and into
 reused `out=` arrays, on one thread, best of 5 calls after a warm-up call. The table is the
 sampler benchmark's Zipf table (tempsample_rs.benchmark.zipf_table), tau = 2. Prints the best
@@ -53,6 +54,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--a", required=True, help="PYTHONPATH entry of build A")
     parser.add_argument("--b", required=True, help="PYTHONPATH entry of build B")
+    parser.add_argument("--a-env", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--b-env", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--frames", default="1e7")
     parser.add_argument("--episodes", default="1e5")
     parser.add_argument("--rounds", type=int, default=5)
@@ -60,7 +63,8 @@ def main(argv=None) -> int:
     best: dict = {"a": {}, "b": {}}
     for _ in range(args.rounds):
         for side in ("a", "b"):
-            env = {**os.environ, "PYTHONPATH": getattr(args, side)}
+            extra = dict(kv.split("=", 1) for kv in getattr(args, f"{side}_env"))
+            env = {**os.environ, "PYTHONPATH": getattr(args, side), **extra}
             out = subprocess.run(
                 [sys.executable, "-c", CHILD, args.frames, args.episodes],
                 env=env,

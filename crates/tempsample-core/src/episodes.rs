@@ -2,21 +2,73 @@
 //!
 //! Per task, its episodes (in episode order) with cumulative frame counts, plus a guide table of
 //! power-of-two buckets (about one episode per bucket) that narrows the search to a handful of
-//! entries. At most 28 bytes per episode in all, independent of the number of frames.
+//! entries. About 20 bytes per episode in all (16 per entry, ~4 of guide), independent of
+//! the number of frames; at most 2^40 frames.
 
 use crate::error::{Result, SampleError};
 use crate::huge_pages::HugeBuf;
 
-/// One episode as seen from its task: where it starts within the task and globally.
+/// Most frames a table may hold: frame positions take 40 bits of an [`Entry`]. (2^40 is about
+/// 1.1e12 frames, thousands of robot-years at 10 Hz.)
+pub const MAX_FRAMES: u64 = 1 << 40;
+/// Bits of the episode id kept in an entry's first word, below the task offset.
+const EPISODE_LOW_BITS: u32 = 24;
+const EPISODE_LOW_MASK: u64 = (1 << EPISODE_LOW_BITS) - 1;
+const GLOBAL_MASK: u64 = MAX_FRAMES - 1;
+
+/// One episode as seen from its task, in 16 bytes (four to a cache line): where it starts
+/// within the task and globally, and its id. Lookups read entries at random from tables much
+/// larger than the caches, so fewer bytes per entry means fewer cache lines per lookup and
+/// more of the table in L2.
+///
+/// `head` = task offset << 24 | episode bits 0..24, so "starts after frame k" is one
+/// comparison with [`Entry::key`]`(k)`; `tail` = global start | episode bits 24..32 << 40.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 #[repr(C)]
 pub struct Entry {
+    head: u64,
+    tail: u64,
+}
+
+impl Entry {
+    /// `task_offset` and `global_start` are below [`MAX_FRAMES`].
+    fn new(task_offset: u64, global_start: u64, episode: u32) -> Self {
+        debug_assert!(task_offset < MAX_FRAMES && global_start < MAX_FRAMES);
+        let episode = episode as u64;
+        Self {
+            head: task_offset << EPISODE_LOW_BITS | (episode & EPISODE_LOW_MASK),
+            tail: global_start | (episode >> EPISODE_LOW_BITS) << 40,
+        }
+    }
+
     /// Frames of the task before this episode.
-    pub task_offset: u64,
+    #[inline(always)]
+    pub fn task_offset(&self) -> u64 {
+        self.head >> EPISODE_LOW_BITS
+    }
+
     /// Global index of the episode's first frame.
-    pub global_start: u64,
-    pub episode: u32,
-    pub length: u32,
+    #[inline(always)]
+    pub fn global_start(&self) -> u64 {
+        self.tail & GLOBAL_MASK
+    }
+
+    #[inline(always)]
+    pub fn episode(&self) -> u32 {
+        ((self.head & EPISODE_LOW_MASK) | (self.tail >> 40) << EPISODE_LOW_BITS) as u32
+    }
+
+    /// The comparison key of frame `k` (< 2^40): `entry.starts_after(Entry::key(k))` is
+    /// `entry.task_offset() > k`.
+    #[inline(always)]
+    pub fn key(k: u64) -> u64 {
+        k << EPISODE_LOW_BITS | EPISODE_LOW_MASK
+    }
+
+    #[inline(always)]
+    pub fn starts_after(&self, key: u64) -> bool {
+        self.head > key
+    }
 }
 
 #[derive(Clone, Debug)]
@@ -79,9 +131,13 @@ impl EpisodeTable {
                     "episode_tasks[{e}] = {task} is not a task id in [0, {num_tasks})"
                 )));
             }
-            total = total.checked_add(len as u64).ok_or_else(|| {
-                SampleError::InvalidEpisodeTable("total frame count overflows 64 bits".into())
-            })?;
+            total += len as u64;
+            if total > MAX_FRAMES {
+                return Err(SampleError::InvalidEpisodeTable(format!(
+                    "episodes 0..={e} hold {total} frames, more than the supported 2^40 \
+                     ({MAX_FRAMES})"
+                )));
+            }
             task_frames[task as usize] += len as u64;
             task_episode_counts[task as usize] += 1;
         }
@@ -94,23 +150,12 @@ impl EpisodeTable {
         }
         task_offsets.push(acc);
         let mut fill = task_offsets.clone();
-        let blank = Entry {
-            task_offset: 0,
-            global_start: 0,
-            episode: 0,
-            length: 0,
-        };
-        let mut entries = vec![blank; lengths.len()];
+        let mut entries = vec![Entry::new(0, 0, 0); lengths.len()];
         let mut running = vec![0u64; num_tasks];
         let mut global = 0u64;
         for (e, (&len, &task)) in lengths.iter().zip(tasks).enumerate() {
             let t = task as usize;
-            entries[fill[t]] = Entry {
-                task_offset: running[t],
-                global_start: global,
-                episode: e as u32,
-                length: len as u32,
-            };
+            entries[fill[t]] = Entry::new(running[t], global, e as u32);
             running[t] += len as u64;
             global += len as u64;
             fill[t] += 1;
@@ -136,7 +181,8 @@ impl EpisodeTable {
             let mut j = 0usize;
             for b in 0..buckets {
                 let first_frame = b << shift;
-                while j + 1 < task_entries.len() && task_entries[j + 1].task_offset <= first_frame {
+                while j + 1 < task_entries.len() && task_entries[j + 1].task_offset() <= first_frame
+                {
                     j += 1;
                 }
                 // Indices into the whole table (< u32::MAX episodes): no task base to add later.
@@ -183,8 +229,14 @@ impl EpisodeTable {
     /// Episode lengths in episode order (rebuilt: the table is stored grouped by task).
     pub fn episode_lengths(&self) -> Vec<i64> {
         let mut out = vec![0i64; self.num_episodes];
-        for e in self.entries.iter() {
-            out[e.episode as usize] = e.length as i64;
+        for t in 0..self.num_tasks {
+            let entries = &self.entries[self.task_offsets[t]..self.task_offsets[t + 1]];
+            for (i, e) in entries.iter().enumerate() {
+                let end = entries
+                    .get(i + 1)
+                    .map_or(self.task_frames[t], |next| next.task_offset());
+                out[e.episode() as usize] = (end - e.task_offset()) as i64;
+            }
         }
         out
     }
@@ -194,7 +246,7 @@ impl EpisodeTable {
         let mut out = vec![0i64; self.num_episodes];
         for t in 0..self.num_tasks {
             for e in &self.entries[self.task_offsets[t]..self.task_offsets[t + 1]] {
-                out[e.episode as usize] = t as i64;
+                out[e.episode() as usize] = t as i64;
             }
         }
         out
@@ -218,9 +270,9 @@ impl EpisodeTable {
     pub fn locate_in(&self, lo: usize, hi: usize, k: u64) -> (&Entry, u64) {
         let window = &self.entries[lo..=hi];
         // Last entry in the window whose first frame is <= k.
-        let j = window.partition_point(|e| e.task_offset <= k) - 1;
+        let j = window.partition_point(|e| e.task_offset() <= k) - 1;
         let entry = &window[j];
-        (entry, k - entry.task_offset)
+        (entry, k - entry.task_offset())
     }
 
     /// The hot path's view of the table: its arrays as plain slices, so a caller's loop keeps
@@ -241,7 +293,7 @@ impl EpisodeTable {
     pub fn locate(&self, task: usize, k: u64) -> (u32, u64) {
         let (lo, hi) = self.window(self.guide_slot(task, k));
         let (entry, frame) = self.locate_in(lo, hi, k);
-        (entry.episode, frame)
+        (entry.episode(), frame)
     }
 
     /// Bytes held by the index structures.
@@ -329,17 +381,18 @@ impl<'a> LookupView<'a> {
         // past the entries that start after k. The second comparison reads max(hi - 1, lo),
         // which for narrower windows is lo, whose start never exceeds k. Longer ones bisect.
         // SAFETY (all reads): lo <= i <= hi < entries.len() per the contract.
-        let offset = |i: usize| unsafe { self.entries.get_unchecked(i).task_offset };
+        let key = Entry::key(k);
+        let after = |i: usize| unsafe { self.entries.get_unchecked(i).starts_after(key) };
         let j = if hi - lo <= 2 {
-            hi - (offset(hi) > k) as usize - (offset(hi.saturating_sub(1).max(lo)) > k) as usize
+            hi - after(hi) as usize - after(hi.saturating_sub(1).max(lo)) as usize
         } else {
             // SAFETY: as above.
             let window = unsafe { self.entries.get_unchecked(lo..=hi) };
-            lo + window.partition_point(|e| e.task_offset <= k) - 1
+            lo + window.partition_point(|e| !e.starts_after(key)) - 1
         };
         // SAFETY: lo <= j <= hi.
         let entry = unsafe { self.entries.get_unchecked(j) };
-        (entry, k - entry.task_offset)
+        (entry, k - entry.task_offset())
     }
 }
 
@@ -413,7 +466,7 @@ mod tests {
                     view.locate_in(lo, hi, k)
                 };
                 assert_eq!(
-                    (entry.episode, frame),
+                    (entry.episode(), frame),
                     t.locate(task, k),
                     "task {task} k {k}"
                 );
@@ -434,5 +487,42 @@ mod tests {
         assert!(EpisodeTable::new(&[1], &[3], Some(2)).is_err());
         let t = EpisodeTable::new(&[1], &[0], Some(3)).unwrap();
         assert_eq!(t.task_frames(), &[1, 0, 0]);
+        // 256 episodes of 2^32 - 1 frames and one of 256 make exactly 2^40; one more is too many.
+        let mut full = vec![u32::MAX as i64; 256];
+        full.push(256);
+        assert!(EpisodeTable::new(&full, &vec![0; 257], None).is_ok());
+        let mut over = full.clone();
+        over.push(1);
+        let err = EpisodeTable::new(&over, &vec![0; 258], None).unwrap_err();
+        assert!(
+            err.to_string().contains("more than the supported 2^40"),
+            "{err}"
+        );
+    }
+
+    /// The packed fields round-trip at their limits, and the comparison key orders entries
+    /// by task offset whatever the episode id.
+    #[test]
+    fn entries_pack_and_compare() {
+        for (offset, start, episode) in [
+            (0u64, 0u64, 0u32),
+            (MAX_FRAMES - 1, MAX_FRAMES - 1, u32::MAX),
+            (12_345, 999, (1 << 24) - 1),
+            (1 << 39, 3, 1 << 24),
+            (7, MAX_FRAMES - 2, 0x8765_4321),
+        ] {
+            let e = Entry::new(offset, start, episode);
+            assert_eq!(
+                (e.task_offset(), e.global_start(), e.episode()),
+                (offset, start, episode)
+            );
+            for k in [
+                offset.saturating_sub(1),
+                offset,
+                (offset + 1).min(MAX_FRAMES - 1),
+            ] {
+                assert_eq!(e.starts_after(Entry::key(k)), offset > k, "{offset} vs {k}");
+            }
+        }
     }
 }

@@ -174,9 +174,9 @@ unsafe fn resolve(table: &LookupView<'_>, outs: &Outputs<'_>, block: &Block) {
         let i = block.first_row + j;
         // SAFETY: the caller of fill_rows owns row i.
         unsafe {
-            outs.episode.write(i, entry.episode as i64);
+            outs.episode.write(i, entry.episode() as i64);
             outs.frame.write(i, frame as i64);
-            outs.index.write(i, (entry.global_start + frame) as i64);
+            outs.index.write(i, (entry.global_start() + frame) as i64);
         }
     }
 }

@@ -322,9 +322,10 @@ fn vector_kernels_match_scalar() {
     let many_lengths: Vec<i64> = (0..3000).map(|e| 1 + (e * 7919) % 997).collect();
     let many_tasks: Vec<i64> = (0..3000).map(|e| (e * 31) % 300).collect();
     let many_weights: Vec<f64> = (0..300).map(|t| ((t % 7) as f64).powi(2)).collect();
-    let mut huge_lengths = vec![u32::MAX as i64 - 3; 300];
+    // 255 * (2^32 - 4) frames: just below the table's 2^40 limit.
+    let mut huge_lengths = vec![u32::MAX as i64 - 3; 255];
     huge_lengths.extend([5, 9, 1]);
-    let mut huge_tasks = vec![0i64; 300];
+    let mut huge_tasks = vec![0i64; 255];
     huge_tasks.extend([1, 1, 2]);
     let cases: Vec<(&str, EpisodeTable, Mixture, Option<u64>)> = vec![
         (
