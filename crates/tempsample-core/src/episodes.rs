@@ -11,10 +11,14 @@ use crate::huge_pages::HugeBuf;
 /// Most frames a table may hold: frame positions take 40 bits of an [`Entry`]. (2^40 is about
 /// 1.1e12 frames, thousands of robot-years at 10 Hz.)
 pub const MAX_FRAMES: u64 = 1 << 40;
-/// Bits of the episode id kept in an entry's first word, below the task offset.
-const EPISODE_LOW_BITS: u32 = 24;
-const EPISODE_LOW_MASK: u64 = (1 << EPISODE_LOW_BITS) - 1;
-const GLOBAL_MASK: u64 = MAX_FRAMES - 1;
+/// How an [`Entry`] packs its fields (the vector lookup kernel unpacks them itself).
+pub(crate) mod entry_layout {
+    /// Bits of the episode id kept in an entry's first word, below the task offset.
+    pub const EPISODE_LOW_BITS: u32 = 24;
+    pub const EPISODE_LOW_MASK: u64 = (1 << EPISODE_LOW_BITS) - 1;
+    pub const GLOBAL_MASK: u64 = super::MAX_FRAMES - 1;
+}
+use entry_layout::{EPISODE_LOW_BITS, EPISODE_LOW_MASK, GLOBAL_MASK};
 
 /// One episode as seen from its task, in 16 bytes (four to a cache line): where it starts
 /// within the task and globally, and its id. Lookups read entries at random from tables much
@@ -360,6 +364,12 @@ impl<'a> LookupView<'a> {
                 *self.guide.get_unchecked(slot + 1) as usize,
             )
         }
+    }
+
+    /// The entries as pairs of u64 (head, tail), for vector kernels.
+    #[inline(always)]
+    pub(crate) fn entries_ptr(&self) -> *const u64 {
+        self.entries.as_ptr() as *const u64
     }
 
     /// Address of entry `i` (for prefetching; never dereferenced here, so any `i` is fine).

@@ -98,6 +98,7 @@ pub(crate) unsafe fn fill_rows(
     outs: &Outputs<'_>,
     rows: std::ops::Range<usize>,
     source: &mut impl RowSource,
+    vector: bool,
 ) {
     let table = table.view();
     let outs = *outs;
@@ -106,7 +107,7 @@ pub(crate) unsafe fn fill_rows(
     for b in 0..blocks + 2 {
         if b >= 2 {
             // SAFETY: the block was staged from in-range draws; its rows are ours.
-            unsafe { resolve(&table, &outs, &ring[(b - 2) % 3]) };
+            unsafe { resolve(&table, &outs, &ring[(b - 2) % 3], vector) };
         }
         if b >= 1 && b <= blocks {
             // SAFETY: the block's slots come from guide_slot of in-range draws.
@@ -165,19 +166,53 @@ unsafe fn stage(table: &LookupView<'_>, block: &mut Block) {
     }
 }
 
+/// Writes the episode, frame and index columns of a staged block (through the vector kernel
+/// when `vector`: only set where the CPU has it).
 #[inline(always)]
-unsafe fn resolve(table: &LookupView<'_>, outs: &Outputs<'_>, block: &Block) {
-    for j in 0..block.len.min(BLOCK) {
-        // SAFETY: the window was computed for this row's k (stage).
-        let (entry, frame) =
-            unsafe { table.locate_in(block.lo[j] as usize, block.hi[j] as usize, block.k[j]) };
-        let i = block.first_row + j;
-        // SAFETY: the caller of fill_rows owns row i.
-        unsafe {
-            outs.episode.write(i, entry.episode() as i64);
-            outs.frame.write(i, frame as i64);
-            outs.index.write(i, (entry.global_start() + frame) as i64);
+unsafe fn resolve(table: &LookupView<'_>, outs: &Outputs<'_>, block: &Block, vector: bool) {
+    #[cfg(target_arch = "x86_64")]
+    if vector && block.len == BLOCK {
+        let first = block.first_row;
+        // SAFETY: `vector` is only set when the CPU has the kernel's features; the windows
+        // were staged for these rows' frames; rows first..first + BLOCK are ours.
+        let mut wide = unsafe {
+            crate::simd::resolve_block(
+                table.entries_ptr(),
+                &block.lo,
+                &block.hi,
+                &block.k,
+                outs.episode.as_mut_ptr().add(first),
+                outs.frame.as_mut_ptr().add(first),
+                outs.index.as_mut_ptr().add(first),
+            )
+        };
+        // Rows with windows of more than 3 entries (rare): row by row, over the kernel's.
+        while wide != 0 {
+            let j = wide.trailing_zeros() as usize;
+            wide &= wide - 1;
+            // SAFETY: as below.
+            unsafe { resolve_row(table, outs, block, j) };
         }
+        return;
+    }
+    let _ = vector;
+    for j in 0..block.len.min(BLOCK) {
+        // SAFETY: the window was computed for this row's k (stage); the row is ours.
+        unsafe { resolve_row(table, outs, block, j) };
+    }
+}
+
+#[inline(always)]
+unsafe fn resolve_row(table: &LookupView<'_>, outs: &Outputs<'_>, block: &Block, j: usize) {
+    // SAFETY: the window was computed for this row's k (stage).
+    let (entry, frame) =
+        unsafe { table.locate_in(block.lo[j] as usize, block.hi[j] as usize, block.k[j]) };
+    let i = block.first_row + j;
+    // SAFETY: the caller of fill_rows owns row i.
+    unsafe {
+        outs.episode.write(i, entry.episode() as i64);
+        outs.frame.write(i, frame as i64);
+        outs.index.write(i, (entry.global_start() + frame) as i64);
     }
 }
 
@@ -196,8 +231,9 @@ fn prefetch<T>(ptr: *const T) {
 mod tests {
     use super::*;
 
-    /// Every count around the block size resolves each row as `locate` does, with `draw`
-    /// called once per row in row order.
+    /// Every count around the block size resolves each row as `locate` does (row by row and,
+    /// where the CPU has it, through the vector kernel, whose wide windows fall back to rows),
+    /// with `draw` called once per row in row order.
     #[test]
     fn pipeline_matches_direct_lookups() {
         let lengths: Vec<i64> = (0..500).map(|e| 1 + (e * 37 % 23)).collect();
@@ -215,15 +251,22 @@ mod tests {
             let t = i % 3;
             (t, (i as u64 * 7919) % table.task_frames()[t])
         };
-        for (first, n) in [
-            (0usize, 0usize),
-            (0, 1),
-            (3, 31),
-            (0, 32),
-            (5, 33),
-            (0, 95),
-            (7, 200),
-        ] {
+        let cases = [false, crate::simd::available()]
+            .into_iter()
+            .flat_map(|vector| {
+                [
+                    (0usize, 0usize),
+                    (0, 1),
+                    (3, 31),
+                    (0, 32),
+                    (5, 33),
+                    (0, 95),
+                    (7, 200),
+                    (1, 320),
+                ]
+                .map(|(first, n)| (vector, first, n))
+            });
+        for (vector, first, n) in cases {
             let rows = first..first + n;
             let total = first + n + 2;
             let mut cols = [
@@ -261,7 +304,7 @@ mod tests {
                     calls: &mut calls,
                 };
                 // SAFETY: rows are in bounds, queries in range, and this test is single-threaded.
-                unsafe { fill_rows(&table, &outs, rows.clone(), &mut source) };
+                unsafe { fill_rows(&table, &outs, rows.clone(), &mut source, vector) };
             }
             assert_eq!(calls, rows.clone().collect::<Vec<_>>());
             for row in 0..total {

@@ -418,7 +418,7 @@ impl IndexSampler {
                 };
                 // SAFETY: the rows of `range` are in bounds and belong to this range only; the
                 // source's draws are in range (see UniformFrames).
-                unsafe { fill_rows(&self.table, &outs, range, &mut source) };
+                unsafe { fill_rows(&self.table, &outs, range, &mut source, self.simd) };
             });
             return Ok(());
         }
@@ -466,7 +466,7 @@ impl IndexSampler {
             };
             // SAFETY: the rows of `range` are in bounds and belong to this chunk only; the
             // source's draws are in range (see PermutedFrames).
-            unsafe { fill_rows(&self.table, &outs, range, &mut source) };
+            unsafe { fill_rows(&self.table, &outs, range, &mut source, self.simd) };
             if c == chunks.len() - 1 {
                 *end_cursors.lock().unwrap_or_else(|e| e.into_inner()) =
                     source.state.iter().map(TaskCursor::cursor).collect();

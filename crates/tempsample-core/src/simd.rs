@@ -119,7 +119,7 @@ impl DrawTables {
 }
 
 #[cfg(target_arch = "x86_64")]
-pub(crate) use x86::{draw_tasks_block, draw_uniform_block, permuted_frames_block};
+pub(crate) use x86::{draw_tasks_block, draw_uniform_block, permuted_frames_block, resolve_block};
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
@@ -429,34 +429,50 @@ mod x86 {
         }
     }
 
-    /// `FeistelPermutation::apply` of each lane: permutation `perm`'s image of `position`.
-    /// Lanes that leave the range walk the cycle, as in the scalar code, until all are in.
-    ///
-    /// # Safety
-    /// Each lane's `perm` indexes a permutation of `perms`, and its position is below its n.
-    #[inline]
-    #[target_feature(enable = "avx512f,avx512dq")]
-    unsafe fn permute(perms: *const i64, perm: __m512i, position: __m512i) -> __m512i {
-        let words = _mm512_mullo_epi64(perm, _mm512_set1_epi64(layout::WORDS as i64));
-        // SAFETY: the fields of permutation `perm` (the contract).
-        let field = |offset: usize| unsafe {
-            _mm512_i64gather_epi64::<8>(words, perms.wrapping_add(offset))
-        };
-        let n = field(layout::N);
-        let shift = field(layout::SHIFT);
-        let b = field(layout::B);
-        let keys: [__m512i; layout::ROUNDS] = std::array::from_fn(|i| field(layout::KEYS + i));
-        let one = _mm512_set1_epi64(1);
-        let a_mask = _mm512_sub_epi64(_mm512_sllv_epi64(one, shift), one);
-        let top_shift = _mm512_and_si512(
-            _mm512_sub_epi64(_mm512_set1_epi64(64), shift),
-            _mm512_set1_epi64(63),
-        );
-        let multiplier = _mm512_set1_epi64(layout::MULTIPLIER as i64);
-        let encrypt = |x: __m512i| {
+    /// One permutation per lane: the fields `FeistelPermutation::encrypt` reads.
+    #[derive(Clone, Copy)]
+    struct Lanes {
+        n: __m512i,
+        shift: __m512i,
+        b: __m512i,
+        keys: [__m512i; layout::ROUNDS],
+    }
+
+    impl Lanes {
+        /// The permutations `perm` (indices into `perms`) of each lane.
+        ///
+        /// # Safety
+        /// Each lane's `perm` indexes a permutation of `perms`.
+        #[inline]
+        #[target_feature(enable = "avx512f,avx512dq")]
+        unsafe fn gather(perms: *const i64, perm: __m512i) -> Self {
+            let words = _mm512_mullo_epi64(perm, _mm512_set1_epi64(layout::WORDS as i64));
+            // SAFETY: the fields of permutation `perm` (the contract).
+            let field = |offset: usize| unsafe {
+                _mm512_i64gather_epi64::<8>(words, perms.wrapping_add(offset))
+            };
+            Self {
+                n: field(layout::N),
+                shift: field(layout::SHIFT),
+                b: field(layout::B),
+                keys: std::array::from_fn(|i| field(layout::KEYS + i)),
+            }
+        }
+
+        /// `FeistelPermutation::encrypt` of each lane.
+        #[inline]
+        #[target_feature(enable = "avx512f,avx512dq")]
+        fn encrypt(&self, x: __m512i) -> __m512i {
+            let one = _mm512_set1_epi64(1);
+            let a_mask = _mm512_sub_epi64(_mm512_sllv_epi64(one, self.shift), one);
+            let top_shift = _mm512_and_si512(
+                _mm512_sub_epi64(_mm512_set1_epi64(64), self.shift),
+                _mm512_set1_epi64(63),
+            );
+            let multiplier = _mm512_set1_epi64(layout::MULTIPLIER as i64);
             let mut left = _mm512_and_si512(x, a_mask);
-            let mut right = _mm512_srlv_epi64(x, shift);
-            for (i, &key) in keys.iter().enumerate() {
+            let mut right = _mm512_srlv_epi64(x, self.shift);
+            for (i, &key) in self.keys.iter().enumerate() {
                 let h = _mm512_mullo_epi64(
                     _mm512_add_epi64(_mm512_xor_si512(right, key), _mm512_srli_epi64::<32>(key)),
                     multiplier,
@@ -467,22 +483,41 @@ mod x86 {
                         a_mask,
                     )
                 } else {
-                    let sum = _mm512_add_epi64(left, mul_hi(h, b));
-                    let wrap = _mm512_cmpge_epu64_mask(sum, b);
-                    _mm512_mask_sub_epi64(sum, wrap, sum, b)
+                    let sum = _mm512_add_epi64(left, mul_hi(h, self.b));
+                    let wrap = _mm512_cmpge_epu64_mask(sum, self.b);
+                    _mm512_mask_sub_epi64(sum, wrap, sum, self.b)
                 };
                 left = right;
                 right = next;
             }
-            _mm512_or_si512(left, _mm512_sllv_epi64(right, shift))
-        };
-        let mut x = encrypt(position);
-        let mut out = _mm512_cmpge_epu64_mask(x, n);
-        while out != 0 {
-            x = _mm512_mask_mov_epi64(x, out, encrypt(x));
-            out &= _mm512_cmpge_epu64_mask(x, n);
+            _mm512_or_si512(left, _mm512_sllv_epi64(right, self.shift))
         }
-        x
+
+        /// `FeistelPermutation::apply` of each lane: the image of `position` (< n). Lanes
+        /// that leave the range walk the cycle, as in the scalar code.
+        #[inline]
+        #[target_feature(enable = "avx512f,avx512dq")]
+        fn apply(&self, position: __m512i) -> __m512i {
+            let x = self.encrypt(position);
+            let out = _mm512_cmpge_epu64_mask(x, self.n);
+            if out == 0 {
+                x
+            } else {
+                self.walk(x, out)
+            }
+        }
+
+        /// The rare cycle walk, out of line so that `apply` stays small enough to inline.
+        #[cold]
+        #[inline(never)]
+        #[target_feature(enable = "avx512f,avx512dq")]
+        fn walk(&self, mut x: __m512i, mut out: __mmask8) -> __m512i {
+            while out != 0 {
+                x = _mm512_mask_mov_epi64(x, out, self.encrypt(x));
+                out &= _mm512_cmpge_epu64_mask(x, self.n);
+            }
+            x
+        }
     }
 
     /// `PermutedFrames::frame` of each row of a block, then its guide slot (prefetched): the
@@ -534,7 +569,7 @@ mod x86 {
                 };
                 let task = load32(tasks);
                 let position = _mm512_loadu_si512(k.as_ptr().add(v * LANES) as *const __m512i);
-                let frame = permute(base, load32(perm), position);
+                let frame = Lanes::gather(base, load32(perm)).apply(position);
                 let (offset, shift) = lookups.guide(task);
                 let slot = _mm512_add_epi64(offset, _mm512_srlv_epi64(frame, shift));
                 _mm512_storeu_si512(k.as_mut_ptr().add(v * LANES) as *mut __m512i, frame);
@@ -545,5 +580,82 @@ mod x86 {
             // A prefetch never faults, whatever the address.
             _mm_prefetch::<_MM_HINT_T0>(t.guide.wrapping_add(slot) as *const i8);
         }
+    }
+
+    /// The lookup's last step for a block (`LookupView::locate_in` on each row's window, then
+    /// the episode, frame and index columns), for windows of up to 3 entries; returns the
+    /// mask of rows (bit j for row j) with wider windows, which the caller resolves itself.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512 F and DQ; `entries` points to the table's entries (pairs of u64:
+    /// head, tail), each row's `lo..=hi` is the window of its frame `k`; the outputs are
+    /// valid for `ROWS` writes.
+    #[target_feature(enable = "avx512f,avx512dq")]
+    pub(crate) unsafe fn resolve_block(
+        entries: *const u64,
+        lo: &[u32; ROWS],
+        hi: &[u32; ROWS],
+        k: &[u64; ROWS],
+        episode_out: *mut i64,
+        frame_out: *mut i64,
+        index_out: *mut i64,
+    ) -> u32 {
+        use crate::episodes::entry_layout::{EPISODE_LOW_BITS, EPISODE_LOW_MASK, GLOBAL_MASK};
+        let heads = entries as *const i64;
+        let tails = heads.wrapping_add(1);
+        let one = _mm512_set1_epi64(1);
+        let mut wide = 0u32;
+        for v in 0..ROWS / LANES {
+            // SAFETY: lanes v*8..v*8+8 of the 32-entry arrays and outputs; entries lo..=hi
+            // exist (the contract), and so does every index gathered below.
+            unsafe {
+                let load32 = |a: &[u32; ROWS]| {
+                    _mm512_cvtepu32_epi64(_mm256_loadu_si256(
+                        a.as_ptr().add(v * LANES) as *const __m256i
+                    ))
+                };
+                let (lo, hi) = (load32(lo), load32(hi));
+                let k = _mm512_loadu_si512(k.as_ptr().add(v * LANES) as *const __m512i);
+                wide |= (_mm512_cmpgt_epu64_mask(_mm512_sub_epi64(hi, lo), _mm512_set1_epi64(2))
+                    as u32)
+                    << (v * LANES);
+                // Entry i's head sits at word 2i.
+                let key = _mm512_or_si512(
+                    _mm512_slli_epi64::<{ EPISODE_LOW_BITS as u32 }>(k),
+                    _mm512_set1_epi64(EPISODE_LOW_MASK as i64),
+                );
+                let before = _mm512_max_epu64(_mm512_sub_epi64(hi, one), lo);
+                let after_hi = _mm512_cmpgt_epu64_mask(
+                    _mm512_i64gather_epi64::<8>(_mm512_slli_epi64::<1>(hi), heads),
+                    key,
+                );
+                let after_before = _mm512_cmpgt_epu64_mask(
+                    _mm512_i64gather_epi64::<8>(_mm512_slli_epi64::<1>(before), heads),
+                    key,
+                );
+                // j = hi - [head(hi) > key] - [head(max(hi - 1, lo)) > key]; wide rows get a
+                // clamped, unused j (redone by the caller).
+                let j = _mm512_mask_sub_epi64(hi, after_hi, hi, one);
+                let j = _mm512_mask_sub_epi64(j, after_before, j, one);
+                let j = _mm512_max_epu64(j, lo);
+                let words = _mm512_slli_epi64::<1>(j);
+                let head = _mm512_i64gather_epi64::<8>(words, heads);
+                let tail = _mm512_i64gather_epi64::<8>(words, tails);
+                let frame =
+                    _mm512_sub_epi64(k, _mm512_srli_epi64::<{ EPISODE_LOW_BITS as u32 }>(head));
+                let episode = _mm512_or_si512(
+                    _mm512_and_si512(head, _mm512_set1_epi64(EPISODE_LOW_MASK as i64)),
+                    _mm512_slli_epi64::<{ EPISODE_LOW_BITS as u32 }>(_mm512_srli_epi64::<40>(tail)),
+                );
+                let index = _mm512_add_epi64(
+                    _mm512_and_si512(tail, _mm512_set1_epi64(GLOBAL_MASK as i64)),
+                    frame,
+                );
+                _mm512_storeu_si512(episode_out.add(v * LANES) as *mut __m512i, episode);
+                _mm512_storeu_si512(frame_out.add(v * LANES) as *mut __m512i, frame);
+                _mm512_storeu_si512(index_out.add(v * LANES) as *mut __m512i, index);
+            }
+        }
+        wide
     }
 }

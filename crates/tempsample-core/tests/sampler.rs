@@ -375,3 +375,30 @@ fn vector_kernels_match_scalar() {
         }
     }
 }
+
+/// Episode ids above 2^24 (an entry keeps their high bits in its second word) come out whole
+/// on both paths: 2^24 + 1000 one-frame episodes, all draws from the last 1000.
+#[test]
+fn episode_ids_above_2_pow_24() {
+    let n = (1usize << 24) + 1000;
+    let tasks: Vec<i64> = (0..n).map(|e| (e >= 1 << 24) as i64).collect();
+    let table = EpisodeTable::new(&vec![1; n], &tasks, None).unwrap();
+    let mixture = Mixture::weights(&[0.0, 1.0]).unwrap();
+    for replacement in [true, false] {
+        let config = SamplerConfig {
+            total_samples: 1 << 20,
+            seed: 3,
+            replacement,
+            segment_size: None,
+        };
+        let fast = IndexSampler::new(table.clone(), mixture.clone(), config.clone()).unwrap();
+        let mut plain = IndexSampler::new(table.clone(), mixture.clone(), config).unwrap();
+        plain.set_simd(false);
+        let [task, episode, frame, index] = fast.sample_vecs(100, 5000).unwrap();
+        assert!(task.iter().all(|&t| t == 1));
+        assert!(frame.iter().all(|&f| f == 0));
+        assert!(episode.iter().all(|&e| e >= 1 << 24 && (e as usize) < n));
+        assert_eq!(episode, index, "one-frame episodes: the frame id is the episode id");
+        assert!(plain.sample_vecs(100, 5000).unwrap() == [task, episode, frame, index]);
+    }
+}
