@@ -466,7 +466,10 @@ impl IndexSampler {
             };
             // SAFETY: the rows of `range` are in bounds and belong to this chunk only; the
             // source's draws are in range (see PermutedFrames).
-            unsafe { fill_rows(&self.table, &outs, range, &mut source, self.simd) };
+            // The vector resolve stays off here: without replacement it measured 10-30%
+            // slower than rows from 3e5 episodes up (and faster below), with replacement
+            // faster at every size; see BENCHMARKS.md.
+            unsafe { fill_rows(&self.table, &outs, range, &mut source, false) };
             if c == chunks.len() - 1 {
                 *end_cursors.lock().unwrap_or_else(|e| e.into_inner()) =
                     source.state.iter().map(TaskCursor::cursor).collect();

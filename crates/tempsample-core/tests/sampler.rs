@@ -398,7 +398,10 @@ fn episode_ids_above_2_pow_24() {
         assert!(task.iter().all(|&t| t == 1));
         assert!(frame.iter().all(|&f| f == 0));
         assert!(episode.iter().all(|&e| e >= 1 << 24 && (e as usize) < n));
-        assert_eq!(episode, index, "one-frame episodes: the frame id is the episode id");
+        assert_eq!(
+            episode, index,
+            "one-frame episodes: the frame id is the episode id"
+        );
         assert!(plain.sample_vecs(100, 5000).unwrap() == [task, episode, frame, index]);
     }
 }
