@@ -25,10 +25,11 @@ use entry_layout::{EPISODE_LOW_BITS, EPISODE_LOW_MASK, GLOBAL_MASK};
 /// larger than the caches, so fewer bytes per entry means fewer cache lines per lookup and
 /// more of the table in L2.
 ///
+/// Aligned to 16 bytes, so an entry never straddles two cache lines.
 /// `head` = task offset << 24 | episode bits 0..24, so "starts after frame k" is one
 /// comparison with [`Entry::key`]`(k)`; `tail` = global start | episode bits 24..32 << 40.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-#[repr(C)]
+#[repr(C, align(16))]
 pub struct Entry {
     head: u64,
     tail: u64,

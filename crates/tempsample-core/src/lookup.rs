@@ -8,7 +8,7 @@
 //! entries have arrived). Each stage is a short loop with no branch on the data, so the draws of
 //! a block overlap in the CPU, and about three blocks of misses are in flight at any time.
 
-use crate::episodes::{Entry, EpisodeTable, LookupView};
+use crate::episodes::{EpisodeTable, LookupView};
 use crate::parallel::SharedSlice;
 
 /// Rows per block: two blocks of work must cover a cache miss to DRAM.
@@ -155,11 +155,10 @@ unsafe fn stage(table: &LookupView<'_>, block: &mut Block) {
     for j in 0..block.len.min(BLOCK) {
         // SAFETY: per fill_rows, the slot is a guide slot of an in-range (task, k).
         let (lo, hi) = unsafe { table.window(block.slot[j]) };
-        // A window can straddle cache lines: fetch both ends.
+        // A window can straddle cache lines: fetch both ends (an entry is 16-byte aligned, so
+        // each end is in one line).
         prefetch(table.entry_addr(lo));
-        prefetch(
-            (table.entry_addr(hi) as *const u8).wrapping_add(std::mem::size_of::<Entry>() - 1),
-        );
+        prefetch(table.entry_addr(hi));
         // Entry indices fit u32: the table refuses more than u32::MAX episodes.
         block.lo[j] = lo as u32;
         block.hi[j] = hi as u32;
