@@ -5,7 +5,8 @@
 
 Each side is a directory put first on PYTHONPATH (a checkout's `python/` with its built
 `_core` extension), plus optional environment settings: `--a python --a-env TEMPSAMPLE_SIMD=0
---b python` times one build's scalar path against its vector kernels. Every round runs A then B in fresh processes; each process times
+--b python` times one build's scalar path against its vector kernels. Every round runs A
+then B in fresh processes; each process times
 `IndexSampler.sample(start, 10**6)` with and without replacement, into fresh arrays and into
 reused `out=` arrays, on one thread, best of 5 calls after a warm-up call. The table is the
 sampler benchmark's Zipf table (tempsample_rs.benchmark.zipf_table), tau = 2. Prints the best

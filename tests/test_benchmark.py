@@ -8,7 +8,8 @@ from tempsample_rs import benchmark
 def test_sampler_benchmark_runs_baselines_and_ours(capsys):
     benchmark.main(["--min-frames", "1e3", "--max-frames", "1e4", "--draws", "20000"])
     out = capsys.readouterr().out
-    for column in ("numpy_choice", "torch_multinomial", "numpy_two_level", "ours_full_norepl_1t"):
+    columns = ("numpy_choice", "torch_multinomial", "numpy_two_level", "numpy_pcg64_raw")
+    for column in (*columns, "ours_full_norepl_1t"):
         assert column in out
     assert "ratios (baseline / ours_full_repl_1t)" in out
     rows = [line for line in out.splitlines() if line.startswith("| 1e+0")]

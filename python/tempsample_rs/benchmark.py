@@ -5,7 +5,8 @@
 
 Baselines: numpy ``Generator.choice(p=...)`` over per-frame weights, ``torch.multinomial`` and
 ``WeightedRandomSampler`` over per-frame weights (they refuse more than 2^24 categories), and a
-vectorised numpy two-level draw (task by ``choice``, then a uniform frame of that task).
+vectorised numpy two-level draw (task by ``choice``, then a uniform frame of that task); raw
+PCG64 output as a yardstick of the machine's current speed.
 Ours: task-level draws, full (task, episode, frame) draws with and without replacement, on 1
 thread and on all threads, into fresh arrays (as the baselines return) and into reused ``out=``
 arrays. Memory is the sampler's index size per episode.
@@ -115,6 +116,9 @@ def run(args) -> int:
             return task_first[t] + k  # tasks are contiguous in this table
 
         row["numpy_two_level"] = best_of(two_level) / draws
+        # Raw PCG64 output: no sampling at all, a yardstick for how fast the VM runs right now
+        # (the targets were set when this took ~3 ns per 64-bit number).
+        row["numpy_pcg64_raw"] = best_of(lambda: rng.bit_generator.random_raw(draws)) / draws
         sampler_r = ts.IndexSampler(lengths, tasks, mix, 10**9, seed=1, replacement=True)
         sampler_w = ts.IndexSampler(lengths, tasks, mix, 10**9, seed=1, replacement=False)
         out = {k: np.empty(draws, np.int64) for k in OUTPUTS}
@@ -162,6 +166,7 @@ def print_table(rows, threads):
         "torch_multinomial",
         "weighted_random_sampler",
         "numpy_two_level",
+        "numpy_pcg64_raw",
         "ours_task_1t",
         "ours_full_repl_1t",
         "ours_full_norepl_1t",
@@ -180,7 +185,7 @@ def print_table(rows, threads):
             + " | ".join(cells)
             + f" | {r['bytes_per_episode']:.1f} |"
         )
-    for ours_col in ("ours_full_repl_1t", f"ours_full_repl_{threads}t"):
+    for ours_col in ("ours_full_repl_1t", "ours_full_repl_out_1t", f"ours_full_repl_{threads}t"):
         print(f"\nratios (baseline / {ours_col})\n")
         for r in rows:
             ours = r[ours_col]
