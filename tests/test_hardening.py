@@ -446,3 +446,14 @@ def test_two_processes_writing_the_same_path(tmp_path):
     s = Store.open(path)
     assert s.gather(np.arange(25))["x"].tolist() == list(range(25))
     assert s.verify() == [] and s.stats["features"]["x"]["count"] == 25
+
+
+def test_episode_table_over_2_pow_40_frames_is_refused():
+    """Entries keep frame positions in 40 bits: a bigger table is a typed error naming it."""
+    import tempsample_rs as ts
+
+    lengths = np.full(257, 2**32 - 1, dtype=np.int64)
+    tasks = np.zeros(257, dtype=np.int64)
+    mix = ts.TaskMixture.proportional([1.0])
+    with pytest.raises(ts.InvalidEpisodeTableError, match=r"more than the supported 2\^40"):
+        ts.IndexSampler(lengths, tasks, mix, 10)
