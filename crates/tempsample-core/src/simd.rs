@@ -1,10 +1,16 @@
-//! AVX-512 versions of the sampler's draw loops, bit-identical to the scalar code.
+//! AVX-512 versions of the sampler's hot loops, bit-identical to the scalar code.
 //!
-//! A block of 32 rows draws 64 random numbers (two `mix64` each), maps them through the alias
-//! table and the task sizes, and computes the guide slots: about 50 scalar instructions a row,
-//! with gathers of tiny tables in between. In 8-lane vectors that is a few instructions a row.
+//! Four kernels, each over a block of 32 rows (4 vectors of 8 lanes):
+//! - `draw_tasks_block`: the task draws (`mix64` of the task stream, then the alias table);
+//! - `draw_uniform_block`: with replacement, the tasks, a uniform frame of each task and its
+//!   guide slot (prefetched): ~50 scalar instructions a row, a few in vectors;
+//! - `permuted_frames_block`: without replacement, the FE2 permutation of each row's position
+//!   (its permutation's fields gathered per lane, the rare cycle walk per lane) and guide slot;
+//! - `resolve_block`: the final entry lookup and the episode, frame and index columns.
+//!
 //! Everything is integer arithmetic, so the vector code computes exactly the scalar values (64x64
 //! -> 128 products are assembled from 32x32 -> 64 ones); tests compare the two on every path.
+//! Per-task tables sit in registers for up to 16 tasks and are gathered from memory beyond.
 //!
 //! The kernels are chosen at run time: the CPU must have AVX-512 F and DQ (`vpmullq`), and the
 //! environment variable `TEMPSAMPLE_SIMD=0` turns them off (for A/B timings and debugging).
