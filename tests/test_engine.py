@@ -360,3 +360,34 @@ def test_core_import_pulls_in_no_heavy_framework():
     code = f"import sys, tempsample_rs; print(sorted({heavy} & set(sys.modules)))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_vector_kernels_give_the_scalar_stream(tmp_path):
+    """TEMPSAMPLE_SIMD=0 turns the AVX-512 kernels off (VECTOR_KERNELS says which is in use);
+    both give the same stream, with and without replacement, over a schedule."""
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, numpy as np, tempsample_rs as ts\n"
+        "rng = np.random.default_rng(0)\n"
+        "lengths = rng.integers(1, 300, 2000); tasks = rng.integers(0, 12, 2000)\n"
+        "m = ts.TaskMixture.temperature(ts.task_sizes(lengths, tasks), ts.Schedule.cosine(1, 5))\n"
+        "out = {'vector': ts.VECTOR_KERNELS}\n"
+        "for r in (True, False):\n"
+        "    s = ts.IndexSampler(lengths, tasks, m, 10**6, seed=9, replacement=r)\n"
+        "    out[r] = s.sample(12_345, 200_000)\n"
+        "np.save(sys.argv[1], out, allow_pickle=True)\n"
+    )
+    results = {}
+    for simd in ("0", "1"):
+        path = tmp_path / f"simd{simd}.npy"
+        env = {**os.environ, "TEMPSAMPLE_SIMD": simd}
+        subprocess.run([sys.executable, "-c", code, str(path)], env=env, check=True)
+        results[simd] = np.load(path, allow_pickle=True).item()
+    assert results["0"]["vector"] is False
+    assert results["1"]["vector"] is ts.VECTOR_KERNELS
+    for r in (True, False):
+        for key, column in results["0"][r].items():
+            np.testing.assert_array_equal(column, results["1"][r][key], err_msg=f"{r} {key}")

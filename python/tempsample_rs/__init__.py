@@ -6,6 +6,7 @@ The core import needs only numpy. ``tempsample_rs.torch`` (torch) and ``tempsamp
 
 from tempsample_rs._core import (
     SAMPLER_FORMAT,
+    VECTOR_KERNELS,
     IndexSampler,
     Schedule,
     TaskMixture,
@@ -20,6 +21,7 @@ from tempsample_rs.store import Store, StoreWriter
 
 __all__ = [
     "SAMPLER_FORMAT",
+    "VECTOR_KERNELS",
     "IndexSampler",
     "Normalizer",
     "Schedule",

@@ -8,6 +8,9 @@ import numpy.typing as npt
 __version__: str
 #: Version of the sample stream's definition (part of every sampler fingerprint).
 SAMPLER_FORMAT: int
+#: Whether the sampler uses its AVX-512 kernels (CPU support, and TEMPSAMPLE_SIMD is not "0").
+#: The sample stream is the same either way.
+VECTOR_KERNELS: bool
 
 _ArrayLike = Union[npt.ArrayLike, Sequence[float], Sequence[int]]
 

@@ -75,6 +75,7 @@ def run(args) -> int:
         torch = None
     draws = args.draws
     threads = os.cpu_count() or 1
+    print(f"vector kernels: {'on' if ts.VECTOR_KERNELS else 'off'}", flush=True)
     rows = []
     frames = int(args.min_frames)
     while frames <= args.max_frames:

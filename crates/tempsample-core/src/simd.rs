@@ -627,7 +627,7 @@ mod x86 {
                     << (v * LANES);
                 // Entry i's head sits at word 2i.
                 let key = _mm512_or_si512(
-                    _mm512_slli_epi64::<{ EPISODE_LOW_BITS as u32 }>(k),
+                    _mm512_slli_epi64::<EPISODE_LOW_BITS>(k),
                     _mm512_set1_epi64(EPISODE_LOW_MASK as i64),
                 );
                 let before = _mm512_max_epu64(_mm512_sub_epi64(hi, one), lo);
@@ -647,11 +647,10 @@ mod x86 {
                 let words = _mm512_slli_epi64::<1>(j);
                 let head = _mm512_i64gather_epi64::<8>(words, heads);
                 let tail = _mm512_i64gather_epi64::<8>(words, tails);
-                let frame =
-                    _mm512_sub_epi64(k, _mm512_srli_epi64::<{ EPISODE_LOW_BITS as u32 }>(head));
+                let frame = _mm512_sub_epi64(k, _mm512_srli_epi64::<EPISODE_LOW_BITS>(head));
                 let episode = _mm512_or_si512(
                     _mm512_and_si512(head, _mm512_set1_epi64(EPISODE_LOW_MASK as i64)),
-                    _mm512_slli_epi64::<{ EPISODE_LOW_BITS as u32 }>(_mm512_srli_epi64::<40>(tail)),
+                    _mm512_slli_epi64::<EPISODE_LOW_BITS>(_mm512_srli_epi64::<40>(tail)),
                 );
                 let index = _mm512_add_epi64(
                     _mm512_and_si512(tail, _mm512_set1_epi64(GLOBAL_MASK as i64)),

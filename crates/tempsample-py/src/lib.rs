@@ -11,6 +11,7 @@ mod store;
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add("SAMPLER_FORMAT", tempsample_core::sampler::SAMPLER_FORMAT)?;
+    m.add("VECTOR_KERNELS", tempsample_core::simd::available())?;
     engine::register(m)?;
     store::register(m)?;
     Ok(())
