@@ -1,7 +1,8 @@
 //! One sampler configuration in a loop, for profilers (perf, cachegrind) and A/B timings of
 //! two builds: `cargo run --release -p tempsample-core --example draw_loop -- r|w EPISODES`
 //! (r: with replacement, w: without). `N` (env) draws per call, 9 calls from advancing starts;
-//! prints the best ns per draw. Episodes of 100 frames over 10 tasks, cosine 1 -> 5, 1 thread.
+//! prints the best ns per draw. Episodes of 100 frames over `TASKS` (env, default 10) tasks,
+//! cosine 1 -> 5, 1 thread.
 use tempsample_core::episodes::EpisodeTable;
 use tempsample_core::mixture::Mixture;
 use tempsample_core::sampler::{IndexSampler, SampleOut, SamplerConfig};
@@ -18,7 +19,10 @@ fn main() {
         .map(|v| v.parse().expect("N is a number"))
         .unwrap_or(4_000_000);
     let lengths = vec![100i64; episodes];
-    let tasks: Vec<i64> = (0..episodes as i64).map(|e| e % 10).collect();
+    let num_tasks: i64 = std::env::var("TASKS")
+        .map(|v| v.parse().expect("TASKS is a number"))
+        .unwrap_or(10);
+    let tasks: Vec<i64> = (0..episodes as i64).map(|e| e % num_tasks).collect();
     let table = EpisodeTable::new(&lengths, &tasks, None).unwrap();
     let sizes: Vec<f64> = table.task_frames().iter().map(|&x| x as f64).collect();
     let mix = Mixture::temperature(&sizes, Schedule::parse("cosine:1:5").unwrap(), None).unwrap();
