@@ -8,8 +8,7 @@
 //! parallel) from the nearest checkpoint, so results never depend on what was called before.
 
 use crate::alias::{AliasTable, AliasView};
-use crate::episodes::EpisodeTable;
-use crate::episodes::LookupView;
+use crate::episodes::{EpisodeTable, LookupView};
 use crate::error::{Result, SampleError};
 use crate::huge_pages::{assume_init_vec, uninit_vec};
 use crate::lookup::{fill_rows, Block, Outputs, RowSource, BLOCK};
@@ -292,6 +291,7 @@ impl IndexSampler {
             }
             g += len;
         }
+        // Used by the x86-64 kernel only.
         let _ = (&mut kernel, &mut tasks);
     }
 
@@ -537,6 +537,7 @@ impl RowSource for UniformFrames<'_> {
                 return true;
             }
         }
+        // Used by the x86-64 kernel only.
         let _ = (table, outs, block);
         false
     }
