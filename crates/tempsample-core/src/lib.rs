@@ -5,8 +5,13 @@
 //! - [`alias`]: Vose alias tables for O(1) draws from a discrete distribution.
 //! - [`schedule`] and [`mixture`]: the temperature policy p_i ∝ (w_i n_i)^(1/tau(t)) and friends.
 //! - [`sampler`]: the global index stream over an episode table, with and without replacement.
+//! - [`simd`]: AVX-512 versions of the sampler's hot loops (chosen at run time, bit-identical).
 //! - [`partition`]: splitting global batches over ranks and DataLoader workers.
 //! - [`store`]: the sharded safetensors trajectory store (writer, mmap reader, window gather).
+
+// The vector kernels' plumbing (simd.rs and the tables it reads) is compiled everywhere but only
+// called on x86-64.
+#![cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 
 pub mod alias;
 pub mod episodes;
