@@ -37,7 +37,7 @@ pub struct Entry {
 
 impl Entry {
     /// `task_offset` and `global_start` are below [`MAX_FRAMES`].
-    fn new(task_offset: u64, global_start: u64, episode: u32) -> Self {
+    pub(crate) fn new(task_offset: u64, global_start: u64, episode: u32) -> Self {
         debug_assert!(task_offset < MAX_FRAMES && global_start < MAX_FRAMES);
         let episode = episode as u64;
         Self {

@@ -235,7 +235,10 @@ mod tests {
     /// with `draw` called once per row in row order.
     #[test]
     fn pipeline_matches_direct_lookups() {
-        let lengths: Vec<i64> = (0..500).map(|e| 1 + (e * 37 % 23)).collect();
+        // The first episode is long, so the table's first window is entry 0 alone (hi = 0).
+        let lengths: Vec<i64> = (0..500)
+            .map(|e| if e == 0 { 100 } else { 1 + (e * 37 % 23) })
+            .collect();
         let tasks: Vec<i64> = (0..500).map(|e| e % 3).collect();
         let table = EpisodeTable::new(&lengths, &tasks, None).unwrap();
         let starts: Vec<u64> = lengths

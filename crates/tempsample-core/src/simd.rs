@@ -630,7 +630,8 @@ mod x86 {
                     _mm512_slli_epi64::<EPISODE_LOW_BITS>(k),
                     _mm512_set1_epi64(EPISODE_LOW_MASK as i64),
                 );
-                let before = _mm512_max_epu64(_mm512_sub_epi64(hi, one), lo);
+                // max(hi - 1, lo) with hi - 1 saturating at 0 (hi = 0 is the table's first entry).
+                let before = _mm512_max_epu64(_mm512_sub_epi64(_mm512_max_epu64(hi, one), one), lo);
                 let after_hi = _mm512_cmpgt_epu64_mask(
                     _mm512_i64gather_epi64::<8>(_mm512_slli_epi64::<1>(hi), heads),
                     key,
@@ -662,5 +663,53 @@ mod x86 {
             }
         }
         wide
+    }
+}
+
+#[cfg(all(test, target_arch = "x86_64"))]
+mod tests {
+    use super::*;
+    use crate::episodes::{Entry, MAX_FRAMES};
+
+    /// The resolve kernel reads entries inside each row's window only: rows whose window is
+    /// entry 0 alone (hi = 0) must not look at the word before the table. Here that word is a
+    /// sentinel that starts after every frame, so a read of it would move the row.
+    #[test]
+    fn resolve_stays_inside_windows() {
+        if !available() {
+            return;
+        }
+        let mut entries = vec![Entry::new(MAX_FRAMES - 1, 0, 99)];
+        entries.extend((0..8).map(|e| Entry::new(10 * e, 1000 + 10 * e, e as u32)));
+        let table = &entries[1..];
+        // Row j: windows (0, 0), (0, 1), (1, 2) and (2, 4) in turn, a frame inside each.
+        let windows = [(0u32, 0u32, 0u64), (0, 1, 15), (1, 2, 12), (2, 4, 37)];
+        let (mut lo, mut hi, mut k) = ([0u32; ROWS], [0u32; ROWS], [0u64; ROWS]);
+        for j in 0..ROWS {
+            let (l, h, f) = windows[j % 4];
+            (lo[j], hi[j], k[j]) = (l, h, f + (j / 4) as u64 % 3);
+        }
+        let (mut episode, mut frame, mut index) = ([0i64; ROWS], [0i64; ROWS], [0i64; ROWS]);
+        // SAFETY: the CPU has the features (checked); windows and frames match the table.
+        let wide = unsafe {
+            resolve_block(
+                table.as_ptr() as *const u64,
+                &lo,
+                &hi,
+                &k,
+                episode.as_mut_ptr(),
+                frame.as_mut_ptr(),
+                index.as_mut_ptr(),
+            )
+        };
+        assert_eq!(wide, 0);
+        for j in 0..ROWS {
+            let e = (k[j] / 10) as i64;
+            assert_eq!(
+                (episode[j], frame[j], index[j]),
+                (e, k[j] as i64 - 10 * e, 1000 + k[j] as i64),
+                "row {j}"
+            );
+        }
     }
 }
