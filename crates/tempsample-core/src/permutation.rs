@@ -116,6 +116,11 @@ impl FeistelPermutation {
         left | (right << self.shift)
     }
 
+    /// (n, k, b, round keys): the fields the vector kernel reads.
+    pub(crate) fn fields(&self) -> (u64, u64, u64, [u64; ROUNDS]) {
+        (self.n, self.shift, self.b, self.keys)
+    }
+
     /// The image of `position` (< n).
     #[inline(always)]
     pub fn apply(&self, position: u64) -> u64 {

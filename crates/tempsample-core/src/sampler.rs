@@ -470,6 +470,7 @@ impl IndexSampler {
                     .map(|(&cursor, &frames)| TaskCursor::new(cursor, frames))
                     .collect(),
                 perms: Vec::new(),
+                slot_tables: Box::new(simd::SlotTables::new()),
             };
             // SAFETY: the rows of `range` are in bounds and belong to this chunk only; the
             // source's draws are in range (see PermutedFrames).
@@ -574,6 +575,8 @@ struct PermutedFrames<'a> {
     state: Vec<TaskCursor>,
     /// Permutations of the epochs this pass has entered; rows refer to them by index.
     perms: Vec<FeistelPermutation>,
+    /// `perms` as the permutation kernel's register tables, while it has at most 16.
+    slot_tables: Box<simd::SlotTables>,
 }
 
 impl RowSource for PermutedFrames<'_> {
@@ -611,10 +614,15 @@ impl RowSource for PermutedFrames<'_> {
             // SAFETY: the kernel is only built when the CPU has its features; its task tables
             // hold every task (they do not depend on the segment); tags index `perms` and
             // positions are below their permutation's length (draw).
+            let in_registers = self.perms.len() <= simd::SlotTables::SLOTS;
+            if in_registers {
+                self.slot_tables.sync(&self.perms);
+            }
             unsafe {
                 simd::permuted_frames_block(
                     kernel,
                     &self.perms,
+                    in_registers.then_some(&*self.slot_tables),
                     &block.task,
                     &block.tag,
                     &mut block.k,
@@ -637,7 +645,14 @@ impl RowSource for PermutedFrames<'_> {
     /// an epoch on every draw): only the tasks' current ones can still be referred to.
     #[inline(always)]
     fn begin_block(&mut self, first_row: usize, len: usize) {
-        if self.perms.len() > 2 * self.state.len() + 64 {
+        // With at most 16 tasks, compacting keeps the list within the permutation kernel's
+        // register tables (at most one current permutation per task).
+        let limit = if self.state.len() <= simd::SlotTables::SLOTS {
+            simd::SlotTables::SLOTS
+        } else {
+            2 * self.state.len() + 64
+        };
+        if self.perms.len() > limit {
             self.compact_perms();
         }
         // A whole block's tasks in one go through the vector kernel, where it can.
@@ -667,6 +682,7 @@ impl PermutedFrames<'_> {
             }
         }
         self.perms = kept;
+        self.slot_tables.clear();
     }
 }
 

@@ -124,12 +124,60 @@ impl DrawTables {
     }
 }
 
+/// The fields of up to 16 permutations (indexed by their place in the pass's list) as 16-entry
+/// arrays, so the permutation kernel reads them from registers instead of gathering 7 words a
+/// lane (the gathers measured ~2 of the kernel's ~5 ns a row).
+#[repr(C, align(64))]
+pub(crate) struct SlotTables {
+    n: [u64; REGISTER_TASKS],
+    shift: [u64; REGISTER_TASKS],
+    b: [u64; REGISTER_TASKS],
+    keys: [[u64; REGISTER_TASKS]; crate::permutation::layout::ROUNDS],
+    /// Slots `0..len` are filled.
+    len: usize,
+}
+
+impl SlotTables {
+    pub const SLOTS: usize = REGISTER_TASKS;
+
+    pub fn new() -> Self {
+        Self {
+            n: [0; REGISTER_TASKS],
+            shift: [0; REGISTER_TASKS],
+            b: [0; REGISTER_TASKS],
+            keys: [[0; REGISTER_TASKS]; crate::permutation::layout::ROUNDS],
+            len: 0,
+        }
+    }
+
+    /// Brings the tables up to `perms` (at most 16): a pass's list only grows between
+    /// compactions, so only the new entries are copied; call [`clear`](Self::clear) when the
+    /// list is rebuilt.
+    pub fn sync(&mut self, perms: &[crate::permutation::FeistelPermutation]) {
+        debug_assert!(perms.len() <= REGISTER_TASKS);
+        for (slot, p) in perms.iter().enumerate().skip(self.len) {
+            let (n, shift, b, keys) = p.fields();
+            self.n[slot] = n;
+            self.shift[slot] = shift;
+            self.b[slot] = b;
+            for (round, key) in keys.iter().enumerate() {
+                self.keys[round][slot] = *key;
+            }
+        }
+        self.len = self.len.max(perms.len());
+    }
+
+    pub fn clear(&mut self) {
+        self.len = 0;
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 pub(crate) use x86::{draw_tasks_block, draw_uniform_block, permuted_frames_block, resolve_block};
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{DrawTables, SmallTables, ROWS};
+    use super::{DrawTables, SlotTables, SmallTables, ROWS};
     use crate::permutation::{layout, FeistelPermutation};
     use crate::rng::GOLDEN_GAMMA;
     use core::arch::x86_64::*;
@@ -232,6 +280,34 @@ mod x86 {
                         t.guide_shift as *const i32,
                     )),
                 )
+            }
+        }
+    }
+
+    /// [`SlotTables`] in registers.
+    struct SlotRegisters {
+        n: [__m512i; 2],
+        shift: [__m512i; 2],
+        b: [__m512i; 2],
+        keys: [[__m512i; 2]; layout::ROUNDS],
+    }
+
+    impl SlotRegisters {
+        #[inline]
+        #[target_feature(enable = "avx512f,avx512dq")]
+        fn load(s: &SlotTables) -> Self {
+            // SAFETY: each array has 16 entries, read as two vectors of 8.
+            let two = |a: &[u64; 16]| unsafe {
+                [
+                    _mm512_loadu_si512(a.as_ptr() as *const __m512i),
+                    _mm512_loadu_si512(a.as_ptr().add(8) as *const __m512i),
+                ]
+            };
+            Self {
+                n: two(&s.n),
+                shift: two(&s.shift),
+                b: two(&s.b),
+                keys: std::array::from_fn(|i| two(&s.keys[i])),
             }
         }
     }
@@ -465,6 +541,18 @@ mod x86 {
             }
         }
 
+        /// The permutations `perm` (< 16) of each lane, from tables in registers.
+        #[inline]
+        #[target_feature(enable = "avx512f,avx512dq")]
+        fn pick(tables: &SlotRegisters, perm: __m512i) -> Self {
+            Self {
+                n: pick(&tables.n, perm),
+                shift: pick(&tables.shift, perm),
+                b: pick(&tables.b, perm),
+                keys: std::array::from_fn(|i| pick(&tables.keys[i], perm)),
+            }
+        }
+
         /// `FeistelPermutation::encrypt` of each lane.
         #[inline]
         #[target_feature(enable = "avx512f,avx512dq")]
@@ -532,11 +620,13 @@ mod x86 {
     /// # Safety
     /// The CPU has AVX-512 F and DQ; `t` satisfies [`DrawTables::new`]'s contract; each row's
     /// `perm` indexes a permutation in `perms`, its task is below `t.alias_len`, and its
-    /// position is below its permutation's length.
+    /// position is below its permutation's length; `slot_tables`, if given, holds all of
+    /// `perms` (at most 16).
     #[target_feature(enable = "avx512f,avx512dq")]
     pub(crate) unsafe fn permuted_frames_block(
         t: &DrawTables,
         perms: &[FeistelPermutation],
+        slot_tables: Option<&SlotTables>,
         tasks: &[u32; ROWS],
         perm: &[u32; ROWS],
         k: &mut [u64; ROWS],
@@ -545,26 +635,36 @@ mod x86 {
         // SAFETY: the caller's contract, passed on.
         unsafe {
             match &t.small {
-                Some(small) => {
-                    permuted_block(t, &InRegisters::load(small), perms, tasks, perm, k, slots)
-                }
-                None => permuted_block(t, &Gathered(t), perms, tasks, perm, k, slots),
+                Some(small) => permuted_block(
+                    t,
+                    &InRegisters::load(small),
+                    perms,
+                    slot_tables,
+                    tasks,
+                    perm,
+                    k,
+                    slots,
+                ),
+                None => permuted_block(t, &Gathered(t), perms, slot_tables, tasks, perm, k, slots),
             }
         }
     }
 
     #[inline]
     #[target_feature(enable = "avx512f,avx512dq")]
+    #[allow(clippy::too_many_arguments)]
     unsafe fn permuted_block(
         t: &DrawTables,
         lookups: &impl TaskTables,
         perms: &[FeistelPermutation],
+        slot_tables: Option<&SlotTables>,
         tasks: &[u32; ROWS],
         perm: &[u32; ROWS],
         k: &mut [u64; ROWS],
         slots: &mut [usize; ROWS],
     ) {
         let base = perms.as_ptr() as *const i64;
+        let registers = slot_tables.map(|s| SlotRegisters::load(s));
         for v in 0..ROWS / LANES {
             // SAFETY: lanes v*8..v*8+8 of the 32-entry arrays; the rest is the contract.
             unsafe {
@@ -575,7 +675,11 @@ mod x86 {
                 };
                 let task = load32(tasks);
                 let position = _mm512_loadu_si512(k.as_ptr().add(v * LANES) as *const __m512i);
-                let frame = Lanes::gather(base, load32(perm)).apply(position);
+                let lanes = match &registers {
+                    Some(r) => Lanes::pick(r, load32(perm)),
+                    None => Lanes::gather(base, load32(perm)),
+                };
+                let frame = lanes.apply(position);
                 let (offset, shift) = lookups.guide(task);
                 let slot = _mm512_add_epi64(offset, _mm512_srlv_epi64(frame, shift));
                 _mm512_storeu_si512(k.as_mut_ptr().add(v * LANES) as *mut __m512i, frame);
