@@ -284,6 +284,19 @@ mod x86 {
         }
     }
 
+    /// A 16-entry table as two vectors of 8, for [`pick`].
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512dq")]
+    fn load16(a: &[u64; 16]) -> [__m512i; 2] {
+        // SAFETY: the array has 16 entries, read as two vectors of 8.
+        unsafe {
+            [
+                _mm512_loadu_si512(a.as_ptr() as *const __m512i),
+                _mm512_loadu_si512(a.as_ptr().add(8) as *const __m512i),
+            ]
+        }
+    }
+
     /// [`SlotTables`] in registers.
     struct SlotRegisters {
         n: [__m512i; 2],
@@ -296,18 +309,11 @@ mod x86 {
         #[inline]
         #[target_feature(enable = "avx512f,avx512dq")]
         fn load(s: &SlotTables) -> Self {
-            // SAFETY: each array has 16 entries, read as two vectors of 8.
-            let two = |a: &[u64; 16]| unsafe {
-                [
-                    _mm512_loadu_si512(a.as_ptr() as *const __m512i),
-                    _mm512_loadu_si512(a.as_ptr().add(8) as *const __m512i),
-                ]
-            };
             Self {
-                n: two(&s.n),
-                shift: two(&s.shift),
-                b: two(&s.b),
-                keys: std::array::from_fn(|i| two(&s.keys[i])),
+                n: load16(&s.n),
+                shift: load16(&s.shift),
+                b: load16(&s.b),
+                keys: std::array::from_fn(|i| load16(&s.keys[i])),
             }
         }
     }
@@ -325,19 +331,12 @@ mod x86 {
         #[inline]
         #[target_feature(enable = "avx512f,avx512dq")]
         fn load(s: &SmallTables) -> Self {
-            // SAFETY: each array has 16 entries, read as two vectors of 8.
-            let two = |a: &[u64; 16]| unsafe {
-                [
-                    _mm512_loadu_si512(a.as_ptr() as *const __m512i),
-                    _mm512_loadu_si512(a.as_ptr().add(8) as *const __m512i),
-                ]
-            };
             Self {
-                threshold: two(&s.threshold),
-                own_alias: two(&s.own_alias),
-                frames: two(&s.frames),
-                offset: two(&s.offset),
-                shift: two(&s.shift),
+                threshold: load16(&s.threshold),
+                own_alias: load16(&s.own_alias),
+                frames: load16(&s.frames),
+                offset: load16(&s.offset),
+                shift: load16(&s.shift),
             }
         }
     }
