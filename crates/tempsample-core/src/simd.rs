@@ -226,8 +226,8 @@ mod x86 {
     trait TaskTables {
         /// (threshold, own | alias << 32) of each lane's column.
         unsafe fn column(&self, column: __m512i) -> (__m512i, __m512i);
-        /// (frames, guide offset, guide shift) of each lane's task.
-        unsafe fn task(&self, task: __m512i) -> (__m512i, __m512i, __m512i);
+        /// Frames of each lane's task.
+        unsafe fn frames(&self, task: __m512i) -> __m512i;
         /// (guide offset, guide shift) of each lane's task.
         unsafe fn guide(&self, task: __m512i) -> (__m512i, __m512i);
     }
@@ -252,19 +252,9 @@ mod x86 {
 
         #[inline]
         #[target_feature(enable = "avx512f,avx512dq")]
-        unsafe fn task(&self, task: __m512i) -> (__m512i, __m512i, __m512i) {
-            let t = self.0;
-            // SAFETY: task < alias_len = the tables' length.
-            unsafe {
-                (
-                    _mm512_i64gather_epi64::<8>(task, t.task_frames as *const i64),
-                    _mm512_i64gather_epi64::<8>(task, t.guide_offsets as *const i64),
-                    _mm512_cvtepu32_epi64(_mm512_i64gather_epi32::<4>(
-                        task,
-                        t.guide_shift as *const i32,
-                    )),
-                )
-            }
+        unsafe fn frames(&self, task: __m512i) -> __m512i {
+            // SAFETY: task < alias_len = the table's length.
+            unsafe { _mm512_i64gather_epi64::<8>(task, self.0.task_frames as *const i64) }
         }
 
         #[inline]
@@ -356,12 +346,8 @@ mod x86 {
 
         #[inline]
         #[target_feature(enable = "avx512f,avx512dq")]
-        unsafe fn task(&self, task: __m512i) -> (__m512i, __m512i, __m512i) {
-            (
-                pick(&self.frames, task),
-                pick(&self.offset, task),
-                pick(&self.shift, task),
-            )
+        unsafe fn frames(&self, task: __m512i) -> __m512i {
+            pick(&self.frames, task)
         }
 
         #[inline]
@@ -490,7 +476,8 @@ mod x86 {
             // task, and lanes v*8..v*8+8 are inside the 32-entry arrays and `task_out`.
             unsafe {
                 let task = alias_draw(lookups, m, mix64(wt));
-                let (n, offset, shift) = lookups.task(task);
+                let n = lookups.frames(task);
+                let (offset, shift) = lookups.guide(task);
                 let k = mul_hi(mix64(wf), n);
                 let slot = _mm512_add_epi64(offset, _mm512_srlv_epi64(k, shift));
                 _mm512_storeu_si512(task_out.add(v * LANES) as *mut __m512i, task);
