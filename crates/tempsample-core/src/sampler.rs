@@ -464,11 +464,7 @@ impl IndexSampler {
                 block_first: usize::MAX,
                 start,
                 task_base: self.task_base,
-                state: chunk_cursors[c]
-                    .iter()
-                    .zip(task_frames)
-                    .map(|(&cursor, &frames)| TaskCursor::new(cursor, frames))
-                    .collect(),
+                cursors: Cursors::new(&chunk_cursors[c], task_frames),
                 perms: Vec::new(),
                 slot_tables: Box::new(simd::SlotTables::new()),
             };
@@ -476,8 +472,7 @@ impl IndexSampler {
             // source's draws are in range (see PermutedFrames).
             unsafe { fill_rows(&self.table, &outs, range, &mut source, vector_resolve) };
             if c == chunks.len() - 1 {
-                *end_cursors.lock().unwrap_or_else(|e| e.into_inner()) =
-                    source.state.iter().map(TaskCursor::cursor).collect();
+                *end_cursors.lock().unwrap_or_else(|e| e.into_inner()) = source.cursors.values();
             }
         });
         self.remember(
@@ -572,7 +567,7 @@ struct PermutedFrames<'a> {
     block_first: usize,
     start: u64,
     task_base: u64,
-    state: Vec<TaskCursor>,
+    cursors: Cursors,
     /// Permutations of the epochs this pass has entered; rows refer to them by index.
     perms: Vec<FeistelPermutation>,
     /// `perms` as the permutation kernel's register tables, while it has at most 16.
@@ -590,21 +585,57 @@ impl RowSource for PermutedFrames<'_> {
         } else {
             self.segments.at(g).draw(CounterRng::at(self.task_base, g)) as usize
         };
-        // SAFETY: task < num_tasks (one alias column per task) and state has num_tasks entries.
-        let c = unsafe { self.state.get_unchecked_mut(task) };
-        if c.slot == u32::MAX {
-            c.slot = self.perms.len() as u32;
-            let key = self.rng.block(stream::PERMUTATION + task as u64, c.epoch);
-            self.perms.push(FeistelPermutation::new(c.frames, key));
+        // SAFETY: task < num_tasks (one alias column per task), the cursors' length.
+        unsafe { self.advance(task) }
+    }
+
+    /// Through the vector kernels where they are on: the tasks (drawn in begin_block), the
+    /// cursor step while no row starts or ends an epoch (the rest row by row), then the
+    /// permutations.
+    #[inline(always)]
+    unsafe fn draw_block(
+        &mut self,
+        _table: &LookupView<'_>,
+        outs: &Outputs<'_>,
+        block: &mut Block,
+    ) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        if self.block_first == block.first_row {
+            if let Some(kernel) = &self.kernel.tables {
+                let first = block.first_row;
+                let (pos, slot) = self.cursors.registers();
+                // SAFETY: the kernel is only built when the CPU has its features; the block's
+                // tasks were drawn from its tables; rows first..first + BLOCK are ours.
+                let done = unsafe {
+                    simd::cursor_block(
+                        kernel,
+                        &self.block_tasks,
+                        pos,
+                        slot,
+                        outs.task.as_mut_ptr().add(first),
+                        &mut block.task,
+                        &mut block.k,
+                        &mut block.tag,
+                    )
+                };
+                for j in done..BLOCK {
+                    let (t, value, tag) = self.draw(first + j);
+                    // SAFETY: row first + j is ours.
+                    unsafe { outs.task.write(first + j, t as i64) };
+                    block.task[j] = t as u32;
+                    block.k[j] = value;
+                    block.tag[j] = tag;
+                }
+                let permuted = self.frames_block(block);
+                debug_assert!(
+                    permuted,
+                    "the permutation kernel runs wherever the tables exist"
+                );
+                return true;
+            }
         }
-        let pending = (task, c.pos, c.slot);
-        c.pos += 1;
-        if c.pos == c.frames {
-            c.pos = 0;
-            c.epoch += 1;
-            c.slot = u32::MAX;
-        }
-        pending
+        let _ = (outs, block);
+        false
     }
 
     #[inline(always)]
@@ -647,10 +678,11 @@ impl RowSource for PermutedFrames<'_> {
     fn begin_block(&mut self, first_row: usize, len: usize) {
         // With at most 16 tasks, compacting keeps the list within the permutation kernel's
         // register tables (at most one current permutation per task).
-        let limit = if self.state.len() <= simd::SlotTables::SLOTS {
+        let tasks = self.cursors.frames.len();
+        let limit = if tasks <= simd::SlotTables::SLOTS {
             simd::SlotTables::SLOTS
         } else {
-            2 * self.state.len() + 64
+            2 * tasks + 64
         };
         if self.perms.len() > limit {
             self.compact_perms();
@@ -672,13 +704,43 @@ impl RowSource for PermutedFrames<'_> {
 }
 
 impl PermutedFrames<'_> {
+    /// `draw`'s cursor step for a row of `task`: (task, position, permutation slot), making
+    /// the epoch's permutation on its first draw.
+    ///
+    /// # Safety
+    /// `task` is below the number of tasks.
+    #[inline(always)]
+    unsafe fn advance(&mut self, task: usize) -> (usize, u64, u32) {
+        let c = &mut self.cursors;
+        // SAFETY: every column has an entry per task (the contract).
+        unsafe {
+            let slot = c.slot.get_unchecked_mut(task);
+            if *slot == simd::NO_SLOT {
+                *slot = self.perms.len() as u64;
+                let epoch = *c.epoch.get_unchecked(task);
+                let key = self.rng.block(stream::PERMUTATION + task as u64, epoch);
+                let frames = *c.frames.get_unchecked(task);
+                self.perms.push(FeistelPermutation::new(frames, key));
+            }
+            let pending = (task, *c.pos.get_unchecked(task), *slot as u32);
+            let pos = c.pos.get_unchecked_mut(task);
+            *pos += 1;
+            if *pos == *c.frames.get_unchecked(task) {
+                *pos = 0;
+                *c.epoch.get_unchecked_mut(task) += 1;
+                *c.slot.get_unchecked_mut(task) = simd::NO_SLOT;
+            }
+            pending
+        }
+    }
+
     #[cold]
     fn compact_perms(&mut self) {
-        let mut kept = Vec::with_capacity(self.state.len());
-        for c in &mut self.state {
-            if c.slot != u32::MAX {
-                kept.push(self.perms[c.slot as usize].clone());
-                c.slot = (kept.len() - 1) as u32;
+        let mut kept = Vec::with_capacity(self.cursors.frames.len());
+        for slot in &mut self.cursors.slot {
+            if *slot != simd::NO_SLOT {
+                kept.push(self.perms[*slot as usize].clone());
+                *slot = (kept.len() - 1) as u64;
             }
         }
         self.perms = kept;
@@ -686,33 +748,60 @@ impl PermutedFrames<'_> {
     }
 }
 
-/// A task's place in its permutation stream during a pass.
-struct TaskCursor {
-    frames: u64,
-    epoch: u64,
+/// The tasks' places in their permutation streams during a pass, one entry per task in each
+/// column; `pos` and `slot` are padded to at least 16 entries so that the cursor kernel loads
+/// them as whole vectors (padding tasks are never drawn).
+struct Cursors {
+    frames: Vec<u64>,
+    epoch: Vec<u64>,
     /// Position within the epoch (< frames).
-    pos: u64,
-    /// Index of the epoch's permutation in the pass's list; u32::MAX until first drawn.
-    slot: u32,
+    pos: Vec<u64>,
+    /// Index of the epoch's permutation in the pass's list; `simd::NO_SLOT` until first drawn.
+    slot: Vec<u64>,
 }
 
-impl TaskCursor {
-    fn new(cursor: u64, frames: u64) -> Self {
+impl Cursors {
+    /// From the tasks' draw counts so far.
+    fn new(cursors: &[u64], frames: &[u64]) -> Self {
+        let padded = frames.len().max(simd::REGISTER_TASKS);
+        let mut pos = vec![0; padded];
+        let mut epoch = vec![0; frames.len()];
+        for (t, (&cursor, &n)) in cursors.iter().zip(frames).enumerate() {
+            epoch[t] = cursor / n.max(1);
+            pos[t] = cursor % n.max(1);
+        }
         Self {
-            frames,
-            epoch: cursor / frames.max(1),
-            pos: cursor % frames.max(1),
-            slot: u32::MAX,
+            frames: frames.to_vec(),
+            epoch,
+            pos,
+            slot: vec![simd::NO_SLOT; padded],
         }
     }
 
-    /// Draws of the task so far (a task without frames is never drawn: its cursor stays).
-    fn cursor(&self) -> u64 {
-        if self.frames == 0 {
-            self.epoch
-        } else {
-            self.epoch * self.frames + self.pos
-        }
+    /// Draws of each task so far (a task without frames is never drawn: its cursor stays).
+    fn values(&self) -> Vec<u64> {
+        (0..self.frames.len())
+            .map(|t| match self.frames[t] {
+                0 => self.epoch[t],
+                n => self.epoch[t] * n + self.pos[t],
+            })
+            .collect()
+    }
+
+    /// The first 16 positions and slots, as the cursor kernel takes them.
+    #[cfg(target_arch = "x86_64")]
+    fn registers(
+        &mut self,
+    ) -> (
+        &mut [u64; simd::REGISTER_TASKS],
+        &[u64; simd::REGISTER_TASKS],
+    ) {
+        let pos = (&mut self.pos[..simd::REGISTER_TASKS]).try_into();
+        let slot = (&self.slot[..simd::REGISTER_TASKS]).try_into();
+        (
+            pos.expect("pos is padded to 16 entries"),
+            slot.expect("slot is padded to 16 entries"),
+        )
     }
 }
 

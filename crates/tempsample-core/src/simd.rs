@@ -38,6 +38,10 @@ fn detected() -> bool {
 /// Rows per call of the block kernels: 4 vectors of 8 (the lookup pipeline's block).
 pub(crate) const ROWS: usize = 32;
 
+/// A task's permutation slot before its epoch's permutation is made (the cursor kernel
+/// leaves such rows to the scalar loop).
+pub(crate) const NO_SLOT: u64 = u32::MAX as u64;
+
 /// Tasks up to which the per-task tables live in vector registers (two of 8 lanes each) and a
 /// lookup is one `vpermt2q`; beyond it the kernels gather from memory (about ten uops each).
 pub(crate) const REGISTER_TASKS: usize = 16;
@@ -173,11 +177,13 @@ impl SlotTables {
 }
 
 #[cfg(target_arch = "x86_64")]
-pub(crate) use x86::{draw_tasks_block, draw_uniform_block, permuted_frames_block, resolve_block};
+pub(crate) use x86::{
+    cursor_block, draw_tasks_block, draw_uniform_block, permuted_frames_block, resolve_block,
+};
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{DrawTables, SlotTables, SmallTables, ROWS};
+    use super::{DrawTables, SlotTables, SmallTables, REGISTER_TASKS, ROWS};
     use crate::permutation::{layout, FeistelPermutation};
     use crate::rng::GOLDEN_GAMMA;
     use core::arch::x86_64::*;
@@ -220,6 +226,20 @@ mod x86 {
             _mm512_add_epi64(hh, _mm512_srli_epi64::<32>(mid)),
             _mm512_add_epi64(_mm512_srli_epi64::<32>(lh), _mm512_srli_epi64::<32>(hl)),
         )
+    }
+
+    // The permutation kernel's `mul_hi_u32(h, b)` needs b < 2^32: true for tasks up to 2^62
+    // frames, and the episode table holds at most MAX_FRAMES in all.
+    const _: () = assert!(crate::episodes::MAX_FRAMES <= 1 << 62);
+
+    /// `mul_hi` for `y < 2^32`, from two 32x32 -> 64 products: x * y = (xh * y) << 32 + xl * y,
+    /// and xh * y + (xl * y >> 32) < 2^64 has no carry to lose.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512dq")]
+    fn mul_hi_u32(x: __m512i, y: __m512i) -> __m512i {
+        let xh = _mm512_shuffle_epi32::<0b10_11_00_01>(x);
+        let low = _mm512_srli_epi64::<32>(_mm512_mul_epu32(x, y));
+        _mm512_srli_epi64::<32>(_mm512_add_epi64(_mm512_mul_epu32(xh, y), low))
     }
 
     /// Per-lane reads of the per-task tables (and of the alias columns, one per task).
@@ -563,7 +583,8 @@ mod x86 {
                         a_mask,
                     )
                 } else {
-                    let sum = _mm512_add_epi64(left, mul_hi(h, self.b));
+                    // b = ceil(n / 2^k) <= 2^ceil(bits(n - 1) / 2) < 2^32 (n <= MAX_FRAMES, asserted above).
+                    let sum = _mm512_add_epi64(left, mul_hi_u32(h, self.b));
                     let wrap = _mm512_cmpge_epu64_mask(sum, self.b);
                     _mm512_mask_sub_epi64(sum, wrap, sum, self.b)
                 };
@@ -676,6 +697,100 @@ mod x86 {
             // A prefetch never faults, whatever the address.
             _mm_prefetch::<_MM_HINT_T0>(t.guide.wrapping_add(slot) as *const i8);
         }
+    }
+
+    /// The sequential step without replacement (`PermutedFrames::draw`) for the rows of a block
+    /// whose task neither starts nor ends an epoch, with at most 16 tasks: each row takes its
+    /// task's position plus its rank among the block's earlier rows of that task, and its
+    /// task's permutation slot. Writes the tasks to `task_out` (as i64) and `block_task`, the
+    /// positions to `k`, the slots to `tag`, and advances `pos` past the rows done. Works a
+    /// vector of 8 rows at a time and stops at the first vector with a row whose task has no
+    /// slot yet (`NO_SLOT`) or reaches the end of its epoch; returns the rows done (a multiple
+    /// of 8), leaving the rest to the caller's scalar loop. Returns 0 with more than 16 tasks.
+    ///
+    /// Ranks come from per-task counts packed 4 bits a task in one u64 a lane (a vector's 8
+    /// rows count at most 8 of a task), summed across lanes as a prefix: no store-to-load
+    /// chain through the cursors, unlike the scalar loop.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512 F and DQ; `t` satisfies [`DrawTables::new`]'s contract; every task
+    /// is below `t.alias_len`; `task_out` is valid for `ROWS` writes.
+    #[target_feature(enable = "avx512f,avx512dq")]
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) unsafe fn cursor_block(
+        t: &DrawTables,
+        tasks: &[u32; ROWS],
+        pos: &mut [u64; REGISTER_TASKS],
+        slot: &[u64; REGISTER_TASKS],
+        task_out: *mut i64,
+        block_task: &mut [u32; ROWS],
+        k: &mut [u64; ROWS],
+        tag: &mut [u32; ROWS],
+    ) -> usize {
+        let Some(small) = &t.small else {
+            return 0;
+        };
+        let frames = load16(&small.frames);
+        let slots = load16(slot);
+        let mut cursor = load16(pos);
+        let zero = _mm512_setzero_si512();
+        let one = _mm512_set1_epi64(1);
+        let nibble = _mm512_set1_epi64(0xF);
+        let no_slot = _mm512_set1_epi64(super::NO_SLOT as i64);
+        let low_shifts = _mm512_set_epi64(28, 24, 20, 16, 12, 8, 4, 0);
+        let high_shifts = _mm512_set_epi64(60, 56, 52, 48, 44, 40, 36, 32);
+        let mut done = 0;
+        for v in 0..ROWS / LANES {
+            // SAFETY: lanes v*8..v*8+8 of the 32-entry arrays and of `task_out`.
+            unsafe {
+                let task32 = _mm256_loadu_si256(tasks.as_ptr().add(v * LANES) as *const __m256i);
+                let task = _mm512_cvtepu32_epi64(task32);
+                let shift = _mm512_slli_epi64::<2>(task);
+                // Inclusive prefix over the lanes of each lane's one-hot count.
+                let own = _mm512_sllv_epi64(one, shift);
+                let mut sum = _mm512_add_epi64(own, _mm512_alignr_epi64::<7>(own, zero));
+                sum = _mm512_add_epi64(sum, _mm512_alignr_epi64::<6>(sum, zero));
+                sum = _mm512_add_epi64(sum, _mm512_alignr_epi64::<4>(sum, zero));
+                let earlier = _mm512_sub_epi64(sum, own);
+                let rank = _mm512_and_si512(_mm512_srlv_epi64(earlier, shift), nibble);
+                let position = _mm512_add_epi64(pick(&cursor, task), rank);
+                let row_slot = pick(&slots, task);
+                let stop =
+                    _mm512_cmpge_epu64_mask(_mm512_add_epi64(position, one), pick(&frames, task))
+                        | _mm512_cmpeq_epi64_mask(row_slot, no_slot);
+                if stop != 0 {
+                    break;
+                }
+                let total = _mm512_permutexvar_epi64(_mm512_set1_epi64(7), sum);
+                cursor = [
+                    _mm512_add_epi64(
+                        cursor[0],
+                        _mm512_and_si512(_mm512_srlv_epi64(total, low_shifts), nibble),
+                    ),
+                    _mm512_add_epi64(
+                        cursor[1],
+                        _mm512_and_si512(_mm512_srlv_epi64(total, high_shifts), nibble),
+                    ),
+                ];
+                _mm512_storeu_si512(task_out.add(v * LANES) as *mut __m512i, task);
+                _mm256_storeu_si256(
+                    block_task.as_mut_ptr().add(v * LANES) as *mut __m256i,
+                    task32,
+                );
+                _mm512_storeu_si512(k.as_mut_ptr().add(v * LANES) as *mut __m512i, position);
+                _mm256_storeu_si256(
+                    tag.as_mut_ptr().add(v * LANES) as *mut __m256i,
+                    _mm512_cvtepi64_epi32(row_slot),
+                );
+            }
+            done += LANES;
+        }
+        // SAFETY: two vectors of 8 into the 16-entry array.
+        unsafe {
+            _mm512_storeu_si512(pos.as_mut_ptr() as *mut __m512i, cursor[0]);
+            _mm512_storeu_si512(pos.as_mut_ptr().add(8) as *mut __m512i, cursor[1]);
+        }
+        done
     }
 
     /// The lookup's last step for a block (`LookupView::locate_in` on each row's window, then

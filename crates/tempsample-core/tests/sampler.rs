@@ -327,6 +327,8 @@ fn vector_kernels_match_scalar() {
     huge_lengths.extend([5, 9, 1]);
     let mut huge_tasks = vec![0i64; 255];
     huge_tasks.extend([1, 1, 2]);
+    let short_lengths: Vec<i64> = (0..64).map(|e| 1 + (e * 13) % 29).collect();
+    let short_tasks: Vec<i64> = (0..64).map(|e| e % 16).collect();
     let cases: Vec<(&str, EpisodeTable, Mixture, Option<u64>)> = vec![
         (
             "three tasks, segments of 50",
@@ -345,6 +347,13 @@ fn vector_kernels_match_scalar() {
             EpisodeTable::new(&many_lengths, &many_tasks, None).unwrap(),
             Mixture::weights(&many_weights).unwrap(),
             Some(1000),
+        ),
+        (
+            // The cursor kernel's last nibble (task 15) and epochs ending inside blocks.
+            "16 short tasks",
+            EpisodeTable::new(&short_lengths, &short_tasks, None).unwrap(),
+            Mixture::uniform(&[1.0; 16]).unwrap(),
+            None,
         ),
         (
             "2^40-frame task",
