@@ -1,7 +1,9 @@
 //! AVX-512 versions of the sampler's hot loops, bit-identical to the scalar code.
 //!
-//! Four kernels, each over a block of 32 rows (4 vectors of 8 lanes):
+//! Five kernels, each over a block of 32 rows (4 vectors of 8 lanes):
 //! - `draw_tasks_block`: the task draws (`mix64` of the task stream, then the alias table);
+//! - `cursor_block`: without replacement, each row's position in its task's permutation (up
+//!   to 16 tasks; rows where an epoch starts or ends are left to the scalar loop);
 //! - `draw_uniform_block`: with replacement, the tasks, a uniform frame of each task and its
 //!   guide slot (prefetched): ~50 scalar instructions a row, a few in vectors;
 //! - `permuted_frames_block`: without replacement, the FE2 permutation of each row's position
