@@ -125,13 +125,8 @@ pub(crate) unsafe fn fill_rows(
                 continue;
             }
             for j in 0..len {
-                let i = first + j;
-                let (t, value, tag) = source.draw(i);
-                // SAFETY: row i is ours.
-                unsafe { outs.task.write(i, t as i64) };
-                block.task[j] = t as u32;
-                block.k[j] = value;
-                block.tag[j] = tag;
+                // SAFETY: the block's rows are ours.
+                unsafe { draw_row(source, &outs, block, j) };
             }
             if len == BLOCK && source.frames_block(block) {
                 continue;
@@ -147,6 +142,27 @@ pub(crate) unsafe fn fill_rows(
             }
         }
     }
+}
+
+/// Draws row `j` of `block` through [`RowSource::draw`]: its task (also into the task
+/// column), pending value and tag.
+///
+/// # Safety
+/// Row `block.first_row + j` is in bounds of the outputs and ours.
+#[inline(always)]
+pub(crate) unsafe fn draw_row(
+    source: &mut impl RowSource,
+    outs: &Outputs<'_>,
+    block: &mut Block,
+    j: usize,
+) {
+    let i = block.first_row + j;
+    let (t, value, tag) = source.draw(i);
+    // SAFETY: row i is ours (the contract).
+    unsafe { outs.task.write(i, t as i64) };
+    block.task[j] = t as u32;
+    block.k[j] = value;
+    block.tag[j] = tag;
 }
 
 /// Reads each row's entry window from the guide and prefetches both ends of it.

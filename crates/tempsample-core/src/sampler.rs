@@ -619,12 +619,8 @@ impl RowSource for PermutedFrames<'_> {
                     )
                 };
                 for j in done..BLOCK {
-                    let (t, value, tag) = self.draw(first + j);
-                    // SAFETY: row first + j is ours.
-                    unsafe { outs.task.write(first + j, t as i64) };
-                    block.task[j] = t as u32;
-                    block.k[j] = value;
-                    block.tag[j] = tag;
+                    // SAFETY: the block's rows are ours.
+                    unsafe { crate::lookup::draw_row(self, outs, block, j) };
                 }
                 let permuted = self.frames_block(block);
                 debug_assert!(
