@@ -37,19 +37,11 @@ pub(crate) trait RowSource {
     #[inline(always)]
     fn begin_block(&mut self, _first_row: usize, _len: usize) {}
     /// Draws a whole block of `BLOCK` rows from `block.first_row` at once, if the source can:
-    /// writes the rows' tasks to `outs.task`, fills `block.task`, `block.k` (the frames, not
-    /// pending values) and `block.slot`, and prefetches the guide slots. Returns false, having
-    /// done nothing, when it cannot; the rows are then drawn one by one.
-    ///
-    /// # Safety
-    /// As for [`fill_rows`]: the block's rows are in bounds of `outs` and ours alone.
+    /// fills `block.out[TASK]`, `block.task`, `block.k` (the frames, not pending values) and
+    /// `block.slot`, and prefetches the guide slots. Returns false, having done nothing, when
+    /// it cannot; the rows are then drawn one by one.
     #[inline(always)]
-    unsafe fn draw_block(
-        &mut self,
-        _table: &LookupView<'_>,
-        _outs: &Outputs<'_>,
-        _block: &mut Block,
-    ) -> bool {
+    fn draw_block(&mut self, _block: &mut Block) -> bool {
         false
     }
     /// Turns a whole drawn block's pending values into frames at once, if the source can:
@@ -65,6 +57,11 @@ pub(crate) trait RowSource {
 pub(crate) struct Block {
     pub first_row: usize,
     len: usize,
+    /// Where the rows' four output columns (task, episode, frame, index) go: the outputs
+    /// themselves, or `out` when the call streams (see [`flush`]).
+    pub dst: [*mut i64; 4],
+    /// The columns of a streamed block, written to the outputs once it is resolved.
+    out: [[i64; BLOCK]; 4],
     pub task: [u32; BLOCK],
     pub tag: [u32; BLOCK],
     /// The pending value, then the row's frame of its task.
@@ -74,10 +71,27 @@ pub(crate) struct Block {
     hi: [u32; BLOCK],
 }
 
+/// Columns of [`Block::out`].
+pub(crate) const TASK: usize = 0;
+const EPISODE: usize = 1;
+const FRAME: usize = 2;
+const INDEX: usize = 3;
+
+/// Calls of at least this many rows on tables of at least `STREAM_TABLE_BYTES` write their
+/// outputs with non-temporal stores. Plain stores read each output line into the caches before
+/// writing it (a read for ownership); with a table much larger than L2 those reads compete with
+/// the table's own misses, and the lines push the table out of L2. On this VM non-temporal
+/// stores are capped at ~2 GB/s (~14 ns a row for the four columns), so they lose on small
+/// tables, where the plain stores run at 7-13 ns a row (BENCHMARKS.md, session 5).
+pub(crate) const STREAM_ROWS: usize = 1 << 16;
+pub(crate) const STREAM_TABLE_BYTES: usize = 8 << 20;
+
 impl Block {
     const EMPTY: Block = Block {
         first_row: 0,
         len: 0,
+        dst: [std::ptr::null_mut(); 4],
+        out: [[0; BLOCK]; 4],
         task: [0; BLOCK],
         tag: [0; BLOCK],
         k: [0; BLOCK],
@@ -99,6 +113,7 @@ pub(crate) unsafe fn fill_rows(
     rows: std::ops::Range<usize>,
     source: &mut impl RowSource,
     vector: bool,
+    stream: bool,
 ) {
     let table = table.view();
     let outs = *outs;
@@ -106,8 +121,14 @@ pub(crate) unsafe fn fill_rows(
     let mut ring = [Block::EMPTY, Block::EMPTY, Block::EMPTY];
     for b in 0..blocks + 2 {
         if b >= 2 {
+            let block = &mut ring[(b - 2) % 3];
             // SAFETY: the block was staged from in-range draws; its rows are ours.
-            unsafe { resolve(&table, &outs, &ring[(b - 2) % 3], vector) };
+            unsafe {
+                resolve(&table, block, vector);
+                if stream {
+                    flush(&outs, block);
+                }
+            }
         }
         if b >= 1 && b <= blocks {
             // SAFETY: the block's slots come from guide_slot of in-range draws.
@@ -119,14 +140,22 @@ pub(crate) unsafe fn fill_rows(
             let len = BLOCK.min(rows.end - first);
             block.first_row = first;
             block.len = len;
+            let columns = [outs.task, outs.episode, outs.frame, outs.index];
+            for ((dst, out), column) in block.dst.iter_mut().zip(&mut block.out).zip(columns) {
+                *dst = if stream {
+                    out.as_mut_ptr()
+                } else {
+                    // SAFETY: rows first..first + len are in bounds and ours (the contract).
+                    unsafe { column.as_mut_ptr().add(first) }
+                };
+            }
             source.begin_block(first, len);
-            // SAFETY: the block's rows are ours (the caller's contract).
-            if len == BLOCK && unsafe { source.draw_block(&table, &outs, block) } {
+            if len == BLOCK && source.draw_block(block) {
                 continue;
             }
             for j in 0..len {
-                // SAFETY: the block's rows are ours.
-                unsafe { draw_row(source, &outs, block, j) };
+                // SAFETY: j < len.
+                unsafe { draw_row(source, block, j) };
             }
             if len == BLOCK && source.frames_block(block) {
                 continue;
@@ -142,24 +171,25 @@ pub(crate) unsafe fn fill_rows(
             }
         }
     }
+    // Non-temporal stores are weakly ordered: make them visible before the caller reads the
+    // outputs or hands them to another thread.
+    #[cfg(target_arch = "x86_64")]
+    if stream {
+        // SAFETY: `sfence` only orders stores.
+        unsafe { core::arch::x86_64::_mm_sfence() };
+    }
 }
 
 /// Draws row `j` of `block` through [`RowSource::draw`]: its task (also into the task
 /// column), pending value and tag.
 ///
 /// # Safety
-/// Row `block.first_row + j` is in bounds of the outputs and ours.
+/// `j` is below the block's length (its `dst` columns have room for it).
 #[inline(always)]
-pub(crate) unsafe fn draw_row(
-    source: &mut impl RowSource,
-    outs: &Outputs<'_>,
-    block: &mut Block,
-    j: usize,
-) {
-    let i = block.first_row + j;
-    let (t, value, tag) = source.draw(i);
-    // SAFETY: row i is ours (the contract).
-    unsafe { outs.task.write(i, t as i64) };
+pub(crate) unsafe fn draw_row(source: &mut impl RowSource, block: &mut Block, j: usize) {
+    let (t, value, tag) = source.draw(block.first_row + j);
+    // SAFETY: the contract.
+    unsafe { block.dst[TASK].add(j).write(t as i64) };
     block.task[j] = t as u32;
     block.k[j] = value;
     block.tag[j] = tag;
@@ -184,21 +214,20 @@ unsafe fn stage(table: &LookupView<'_>, block: &mut Block) {
 /// Writes the episode, frame and index columns of a staged block (through the vector kernel
 /// when `vector`: only set where the CPU has it).
 #[inline(always)]
-unsafe fn resolve(table: &LookupView<'_>, outs: &Outputs<'_>, block: &Block, vector: bool) {
+unsafe fn resolve(table: &LookupView<'_>, block: &Block, vector: bool) {
     #[cfg(target_arch = "x86_64")]
     if vector && block.len == BLOCK {
-        let first = block.first_row;
         // SAFETY: `vector` is only set when the CPU has the kernel's features; the windows
-        // were staged for these rows' frames; rows first..first + BLOCK are ours.
+        // were staged for these rows' frames; each `dst` column has room for BLOCK rows.
         let mut wide = unsafe {
             crate::simd::resolve_block(
                 table.entries_ptr(),
                 &block.lo,
                 &block.hi,
                 &block.k,
-                outs.episode.as_mut_ptr().add(first),
-                outs.frame.as_mut_ptr().add(first),
-                outs.index.as_mut_ptr().add(first),
+                block.dst[EPISODE],
+                block.dst[FRAME],
+                block.dst[INDEX],
             )
         };
         // Rows with windows of more than 3 entries (rare): row by row, over the kernel's.
@@ -206,28 +235,84 @@ unsafe fn resolve(table: &LookupView<'_>, outs: &Outputs<'_>, block: &Block, vec
             let j = wide.trailing_zeros() as usize;
             wide &= wide - 1;
             // SAFETY: as below.
-            unsafe { resolve_row(table, outs, block, j) };
+            unsafe { resolve_row(table, block, j) };
         }
         return;
     }
     let _ = vector;
     for j in 0..block.len.min(BLOCK) {
-        // SAFETY: the window was computed for this row's k (stage); the row is ours.
-        unsafe { resolve_row(table, outs, block, j) };
+        // SAFETY: the window was computed for this row's k (stage).
+        unsafe { resolve_row(table, block, j) };
     }
 }
 
 #[inline(always)]
-unsafe fn resolve_row(table: &LookupView<'_>, outs: &Outputs<'_>, block: &Block, j: usize) {
+unsafe fn resolve_row(table: &LookupView<'_>, block: &Block, j: usize) {
     // SAFETY: the window was computed for this row's k (stage).
     let (entry, frame) =
         unsafe { table.locate_in(block.lo[j] as usize, block.hi[j] as usize, block.k[j]) };
-    let i = block.first_row + j;
-    // SAFETY: the caller of fill_rows owns row i.
+    // SAFETY: j is below the block's length, so inside its `dst` columns.
     unsafe {
-        outs.episode.write(i, entry.episode() as i64);
-        outs.frame.write(i, frame as i64);
-        outs.index.write(i, (entry.global_start() + frame) as i64);
+        block.dst[EPISODE].add(j).write(entry.episode() as i64);
+        block.dst[FRAME].add(j).write(frame as i64);
+        block.dst[INDEX]
+            .add(j)
+            .write((entry.global_start() + frame) as i64);
+    }
+}
+
+/// Copies a resolved streamed block's four columns to the outputs, with non-temporal stores
+/// where the CPU has them (see [`STREAM_ROWS`]).
+///
+/// # Safety
+/// The block's rows are in bounds of the outputs and ours alone.
+#[inline(always)]
+unsafe fn flush(outs: &Outputs<'_>, block: &Block) {
+    let (first, len) = (block.first_row, block.len.min(BLOCK));
+    let columns = [outs.task, outs.episode, outs.frame, outs.index];
+    for (column, values) in columns.iter().zip(&block.out) {
+        // SAFETY: rows first..first + len are in bounds and ours (the contract).
+        let dst = unsafe { column.as_mut_ptr().add(first) };
+        // SAFETY: as above; the block's columns and the outputs do not overlap.
+        #[cfg(target_arch = "x86_64")]
+        unsafe {
+            stream_rows(values.as_ptr(), dst, len)
+        };
+        // SAFETY: as above.
+        #[cfg(not(target_arch = "x86_64"))]
+        unsafe {
+            std::ptr::copy_nonoverlapping(values.as_ptr(), dst, len)
+        };
+    }
+}
+
+/// Copies `len` values to `dst`: the whole cache lines of the destination with non-temporal
+/// stores (no read for ownership, no cache pollution), the partial lines at either end with
+/// plain stores (the next block completes them while the line is still cached).
+///
+/// # Safety
+/// `src` is valid for `len` reads and `dst` for `len` writes; they do not overlap.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn stream_rows(src: *const i64, dst: *mut i64, len: usize) {
+    use core::arch::x86_64::{__m128i, _mm_loadu_si128, _mm_stream_si128};
+    const PER_LINE: usize = 64 / 8;
+    let misaligned = (dst as usize % 64) / 8;
+    let head = ((PER_LINE - misaligned) % PER_LINE).min(len);
+    let lines = (len - head) / PER_LINE;
+    // SAFETY: every index below is < len (the contract); the line stores write dst rows
+    // head + 8l .. head + 8l + 8, which start on a 64-byte boundary (16-byte aligned stores).
+    unsafe {
+        std::ptr::copy_nonoverlapping(src, dst, head);
+        for l in 0..lines {
+            let row = head + l * PER_LINE;
+            for q in 0..4 {
+                let v = _mm_loadu_si128(src.add(row + 2 * q) as *const __m128i);
+                _mm_stream_si128(dst.add(row + 2 * q) as *mut __m128i, v);
+            }
+        }
+        let done = head + lines * PER_LINE;
+        std::ptr::copy_nonoverlapping(src.add(done), dst.add(done), len - done);
     }
 }
 
@@ -269,9 +354,12 @@ mod tests {
             let t = i % 3;
             (t, (i as u64 * 7919) % table.task_frames()[t])
         };
+        // Streamed rows start at every offset within a cache line (first = 0..8 and the
+        // columns' own alignment), so the partial lines at both ends are covered.
         let cases = [false, crate::simd::available()]
             .into_iter()
-            .flat_map(|vector| {
+            .flat_map(|vector| [(vector, false), (vector, true)])
+            .flat_map(|(vector, stream)| {
                 [
                     (0usize, 0usize),
                     (0, 1),
@@ -281,10 +369,12 @@ mod tests {
                     (0, 95),
                     (7, 200),
                     (1, 320),
+                    (2, 1001),
+                    (6, 6),
                 ]
-                .map(|(first, n)| (vector, first, n))
+                .map(|(first, n)| (vector, stream, first, n))
             });
-        for (vector, first, n) in cases {
+        for (vector, stream, first, n) in cases {
             let rows = first..first + n;
             let total = first + n + 2;
             let mut cols = [
@@ -322,7 +412,7 @@ mod tests {
                     calls: &mut calls,
                 };
                 // SAFETY: rows are in bounds, queries in range, and this test is single-threaded.
-                unsafe { fill_rows(&table, &outs, rows.clone(), &mut source, vector) };
+                unsafe { fill_rows(&table, &outs, rows.clone(), &mut source, vector, stream) };
             }
             assert_eq!(calls, rows.clone().collect::<Vec<_>>());
             for row in 0..total {

@@ -11,7 +11,7 @@ use crate::alias::{AliasTable, AliasView};
 use crate::episodes::{EpisodeTable, LookupView};
 use crate::error::{Result, SampleError};
 use crate::huge_pages::{assume_init_vec, uninit_vec};
-use crate::lookup::{fill_rows, Block, Outputs, RowSource, BLOCK};
+use crate::lookup::{self, fill_rows, Block, Outputs, RowSource, BLOCK};
 use crate::mixture::{Mixture, MixtureKind};
 use crate::parallel::{for_each_chunk, for_each_range, split, SharedSlice};
 use crate::permutation::FeistelPermutation;
@@ -405,6 +405,8 @@ impl IndexSampler {
             return Ok(());
         }
         let tables = self.tables_for_range(start, end)?;
+        let stream =
+            count >= lookup::STREAM_ROWS && self.table.memory_bytes() >= lookup::STREAM_TABLE_BYTES;
         if self.config.replacement {
             let task_frames = self.table.task_frames();
             let (task_base, frame_base) = (self.task_base, self.frame_base);
@@ -421,7 +423,7 @@ impl IndexSampler {
                 };
                 // SAFETY: the rows of `range` are in bounds and belong to this range only; the
                 // source's draws are in range (see UniformFrames).
-                unsafe { fill_rows(&self.table, &outs, range, &mut source, self.simd) };
+                unsafe { fill_rows(&self.table, &outs, range, &mut source, self.simd, stream) };
             });
             return Ok(());
         }
@@ -470,7 +472,16 @@ impl IndexSampler {
             };
             // SAFETY: the rows of `range` are in bounds and belong to this chunk only; the
             // source's draws are in range (see PermutedFrames).
-            unsafe { fill_rows(&self.table, &outs, range, &mut source, vector_resolve) };
+            unsafe {
+                fill_rows(
+                    &self.table,
+                    &outs,
+                    range,
+                    &mut source,
+                    vector_resolve,
+                    stream,
+                )
+            };
             if c == chunks.len() - 1 {
                 *end_cursors.lock().unwrap_or_else(|e| e.into_inner()) = source.cursors.values();
             }
@@ -508,12 +519,7 @@ struct UniformFrames<'a> {
 
 impl RowSource for UniformFrames<'_> {
     #[inline(always)]
-    unsafe fn draw_block(
-        &mut self,
-        table: &LookupView<'_>,
-        outs: &Outputs<'_>,
-        block: &mut Block,
-    ) -> bool {
+    fn draw_block(&mut self, block: &mut Block) -> bool {
         #[cfg(target_arch = "x86_64")]
         {
             let g0 = self.start + block.first_row as u64;
@@ -524,7 +530,7 @@ impl RowSource for UniformFrames<'_> {
                     simd::draw_uniform_block(
                         kernel,
                         g0,
-                        outs.task.as_mut_ptr().add(block.first_row),
+                        block.dst[crate::lookup::TASK],
                         &mut block.task,
                         &mut block.k,
                         &mut block.slot,
@@ -534,7 +540,7 @@ impl RowSource for UniformFrames<'_> {
             }
         }
         // Used by the x86-64 kernel only.
-        let _ = (table, outs, block);
+        let _ = block;
         false
     }
 
@@ -593,16 +599,10 @@ impl RowSource for PermutedFrames<'_> {
     /// cursor step while no row starts or ends an epoch (the rest row by row), then the
     /// permutations.
     #[inline(always)]
-    unsafe fn draw_block(
-        &mut self,
-        _table: &LookupView<'_>,
-        outs: &Outputs<'_>,
-        block: &mut Block,
-    ) -> bool {
+    fn draw_block(&mut self, block: &mut Block) -> bool {
         #[cfg(target_arch = "x86_64")]
         if self.block_first == block.first_row {
             if let Some(kernel) = &self.kernel.tables {
-                let first = block.first_row;
                 let (pos, slot) = self.cursors.registers();
                 // SAFETY: the kernel is only built when the CPU has its features; the block's
                 // tasks were drawn from its tables; rows first..first + BLOCK are ours.
@@ -612,15 +612,15 @@ impl RowSource for PermutedFrames<'_> {
                         &self.block_tasks,
                         pos,
                         slot,
-                        outs.task.as_mut_ptr().add(first),
+                        block.dst[crate::lookup::TASK],
                         &mut block.task,
                         &mut block.k,
                         &mut block.tag,
                     )
                 };
                 for j in done..BLOCK {
-                    // SAFETY: the block's rows are ours.
-                    unsafe { crate::lookup::draw_row(self, outs, block, j) };
+                    // SAFETY: j < BLOCK, the block's length.
+                    unsafe { crate::lookup::draw_row(self, block, j) };
                 }
                 let permuted = self.frames_block(block);
                 debug_assert!(
@@ -630,7 +630,7 @@ impl RowSource for PermutedFrames<'_> {
                 return true;
             }
         }
-        let _ = (outs, block);
+        let _ = block;
         false
     }
 

@@ -414,3 +414,36 @@ fn episode_ids_above_2_pow_24() {
         assert!(plain.sample_vecs(100, 5000).unwrap() == [task, episode, frame, index]);
     }
 }
+
+/// Big calls on big tables write their outputs with non-temporal stores (lookup::flush): the
+/// same rows as calls small enough to write them directly.
+#[test]
+fn streamed_outputs_match_direct_writes() {
+    // 600k episodes: a table of ~12 MB, above the 8 MiB streaming threshold.
+    let lengths: Vec<i64> = (0..600_000).map(|e| 20 + (e * 7) % 61).collect();
+    let tasks: Vec<i64> = (0..600_000).map(|e| (e * 13) % 7).collect();
+    let table = EpisodeTable::new(&lengths, &tasks, None).unwrap();
+    assert!(table.memory_bytes() >= 8 << 20, "{}", table.memory_bytes());
+    let sizes: Vec<f64> = table.task_frames().iter().map(|&x| x as f64).collect();
+    let mixture = Mixture::proportional(&sizes).unwrap();
+    for replacement in [true, false] {
+        let config = SamplerConfig {
+            total_samples: 1 << 30,
+            seed: 5,
+            replacement,
+            segment_size: None,
+        };
+        let s = IndexSampler::new(table.clone(), mixture.clone(), config).unwrap();
+        let (start, count, piece) = (3u64, 200_003usize, 10_000usize);
+        let big = s.sample_vecs(start, count).unwrap();
+        let mut small: [Vec<i64>; 4] = Default::default();
+        for offset in (0..count).step_by(piece) {
+            let n = piece.min(count - offset);
+            let part = s.sample_vecs(start + offset as u64, n).unwrap();
+            for (column, values) in small.iter_mut().zip(part) {
+                column.extend(values);
+            }
+        }
+        assert!(big == small, "replacement={replacement}");
+    }
+}
