@@ -405,8 +405,12 @@ impl IndexSampler {
             return Ok(());
         }
         let tables = self.tables_for_range(start, end)?;
-        let stream =
-            count >= lookup::STREAM_ROWS && self.table.memory_bytes() >= lookup::STREAM_TABLE_BYTES;
+        // Streaming the outputs paid off without replacement only: with replacement it made
+        // fresh arrays slower (18.4 -> 23.2 ns at 10^6 episodes) and `out=` no faster, while
+        // without it took 28.1 -> 16.3 (BENCHMARKS.md, session 5).
+        let stream = !self.config.replacement
+            && count >= lookup::STREAM_ROWS
+            && self.table.memory_bytes() >= lookup::STREAM_TABLE_BYTES;
         if self.config.replacement {
             let task_frames = self.table.task_frames();
             let (task_base, frame_base) = (self.task_base, self.frame_base);

@@ -415,8 +415,9 @@ fn episode_ids_above_2_pow_24() {
     }
 }
 
-/// Big calls on big tables write their outputs with non-temporal stores (lookup::flush): the
-/// same rows as calls small enough to write them directly.
+/// Big calls on big tables without replacement write their outputs with non-temporal stores
+/// (lookup::flush): the same rows as calls small enough to write them directly (with
+/// replacement both write directly).
 #[test]
 fn streamed_outputs_match_direct_writes() {
     // 600k episodes: a table of ~12 MB, above the 8 MiB streaming threshold.
