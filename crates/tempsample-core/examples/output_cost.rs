@@ -1,3 +1,10 @@
+//! What writing the outputs costs: the same rows drawn into four big columns (30 * 32768 rows,
+//! beyond the L2 cache) and, in 30 calls of 32768 rows, into the first 32768 rows of each
+//! (which stay in L2), alternating call by call so that both see the same machine phases.
+//! `cargo run --release -p tempsample-core --example output_cost -- r|w EPISODES`
+//! (r: with replacement, w: without); 10 tasks of 100-frame episodes, 1 thread.
+//! Calls of 32768 rows never stream their outputs (lookup::STREAM_ROWS), so on big tables
+//! this compares streamed big calls with cached small ones.
 use tempsample_core::episodes::EpisodeTable;
 use tempsample_core::mixture::Mixture;
 use tempsample_core::sampler::{IndexSampler, SampleOut, SamplerConfig};
