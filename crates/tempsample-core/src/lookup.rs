@@ -57,10 +57,11 @@ pub(crate) trait RowSource {
 pub(crate) struct Block {
     pub first_row: usize,
     len: usize,
-    /// Where the rows' four output columns (task, episode, frame, index) go: the outputs
-    /// themselves, or `out` when the call streams (see [`flush`]).
-    pub dst: [*mut i64; 4],
-    /// The columns of a streamed block, written to the outputs once it is resolved.
+    /// The rows of the four output columns (task, episode, frame, index) in the outputs.
+    direct: [*mut i64; 4],
+    /// Whether the rows go to `out` first, to be streamed to the outputs once the block is
+    /// resolved (see [`flush`]), instead of straight to `direct`.
+    streamed: bool,
     out: [[i64; BLOCK]; 4],
     pub task: [u32; BLOCK],
     pub tag: [u32; BLOCK],
@@ -87,10 +88,21 @@ pub(crate) const STREAM_ROWS: usize = 1 << 16;
 pub(crate) const STREAM_TABLE_BYTES: usize = 8 << 20;
 
 impl Block {
+    /// Where the block's rows of output column `c` (`TASK`, ...) are written.
+    #[inline(always)]
+    pub fn column(&mut self, c: usize) -> *mut i64 {
+        if self.streamed {
+            self.out[c].as_mut_ptr()
+        } else {
+            self.direct[c]
+        }
+    }
+
     const EMPTY: Block = Block {
         first_row: 0,
         len: 0,
-        dst: [std::ptr::null_mut(); 4],
+        direct: [std::ptr::null_mut(); 4],
+        streamed: false,
         out: [[0; BLOCK]; 4],
         task: [0; BLOCK],
         tag: [0; BLOCK],
@@ -141,14 +153,9 @@ pub(crate) unsafe fn fill_rows(
             block.first_row = first;
             block.len = len;
             let columns = [outs.task, outs.episode, outs.frame, outs.index];
-            for ((dst, out), column) in block.dst.iter_mut().zip(&mut block.out).zip(columns) {
-                *dst = if stream {
-                    out.as_mut_ptr()
-                } else {
-                    // SAFETY: rows first..first + len are in bounds and ours (the contract).
-                    unsafe { column.as_mut_ptr().add(first) }
-                };
-            }
+            // SAFETY: rows first..first + len are in bounds and ours (the contract).
+            block.direct = columns.map(|c| unsafe { c.as_mut_ptr().add(first) });
+            block.streamed = stream;
             source.begin_block(first, len);
             if len == BLOCK && source.draw_block(block) {
                 continue;
@@ -184,12 +191,12 @@ pub(crate) unsafe fn fill_rows(
 /// column), pending value and tag.
 ///
 /// # Safety
-/// `j` is below the block's length (its `dst` columns have room for it).
+/// `j` is below the block's length (its columns have room for it).
 #[inline(always)]
 pub(crate) unsafe fn draw_row(source: &mut impl RowSource, block: &mut Block, j: usize) {
     let (t, value, tag) = source.draw(block.first_row + j);
     // SAFETY: the contract.
-    unsafe { block.dst[TASK].add(j).write(t as i64) };
+    unsafe { block.column(TASK).add(j).write(t as i64) };
     block.task[j] = t as u32;
     block.k[j] = value;
     block.tag[j] = tag;
@@ -214,20 +221,25 @@ unsafe fn stage(table: &LookupView<'_>, block: &mut Block) {
 /// Writes the episode, frame and index columns of a staged block (through the vector kernel
 /// when `vector`: only set where the CPU has it).
 #[inline(always)]
-unsafe fn resolve(table: &LookupView<'_>, block: &Block, vector: bool) {
+unsafe fn resolve(table: &LookupView<'_>, block: &mut Block, vector: bool) {
     #[cfg(target_arch = "x86_64")]
     if vector && block.len == BLOCK {
+        let (episode, frame, index) = (
+            block.column(EPISODE),
+            block.column(FRAME),
+            block.column(INDEX),
+        );
         // SAFETY: `vector` is only set when the CPU has the kernel's features; the windows
-        // were staged for these rows' frames; each `dst` column has room for BLOCK rows.
+        // were staged for these rows' frames; each column has room for BLOCK rows.
         let mut wide = unsafe {
             crate::simd::resolve_block(
                 table.entries_ptr(),
                 &block.lo,
                 &block.hi,
                 &block.k,
-                block.dst[EPISODE],
-                block.dst[FRAME],
-                block.dst[INDEX],
+                episode,
+                frame,
+                index,
             )
         };
         // Rows with windows of more than 3 entries (rare): row by row, over the kernel's.
@@ -247,17 +259,19 @@ unsafe fn resolve(table: &LookupView<'_>, block: &Block, vector: bool) {
 }
 
 #[inline(always)]
-unsafe fn resolve_row(table: &LookupView<'_>, block: &Block, j: usize) {
+unsafe fn resolve_row(table: &LookupView<'_>, block: &mut Block, j: usize) {
     // SAFETY: the window was computed for this row's k (stage).
     let (entry, frame) =
         unsafe { table.locate_in(block.lo[j] as usize, block.hi[j] as usize, block.k[j]) };
-    // SAFETY: j is below the block's length, so inside its `dst` columns.
+    let (episode, index) = (
+        entry.episode() as i64,
+        (entry.global_start() + frame) as i64,
+    );
+    // SAFETY: j is below the block's length, so inside its columns.
     unsafe {
-        block.dst[EPISODE].add(j).write(entry.episode() as i64);
-        block.dst[FRAME].add(j).write(frame as i64);
-        block.dst[INDEX]
-            .add(j)
-            .write((entry.global_start() + frame) as i64);
+        block.column(EPISODE).add(j).write(episode);
+        block.column(FRAME).add(j).write(frame as i64);
+        block.column(INDEX).add(j).write(index);
     }
 }
 

@@ -534,7 +534,7 @@ impl RowSource for UniformFrames<'_> {
                     simd::draw_uniform_block(
                         kernel,
                         g0,
-                        block.dst[crate::lookup::TASK],
+                        block.column(crate::lookup::TASK),
                         &mut block.task,
                         &mut block.k,
                         &mut block.slot,
@@ -616,7 +616,7 @@ impl RowSource for PermutedFrames<'_> {
                         &self.block_tasks,
                         pos,
                         slot,
-                        block.dst[crate::lookup::TASK],
+                        block.column(crate::lookup::TASK),
                         &mut block.task,
                         &mut block.k,
                         &mut block.tag,
