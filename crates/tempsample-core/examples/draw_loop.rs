@@ -3,6 +3,12 @@
 //! (r: with replacement, w: without). `N` (env) draws per call, 9 calls from advancing starts;
 //! prints the best ns per draw. Episodes of 100 frames over `TASKS` (env, default 10) tasks,
 //! cosine 1 -> 5, 1 thread.
+//!
+//! With `OUTPUT_COST=1` it measures what writing the outputs costs instead: 60 calls that
+//! alternate between all `N` rows at once and the same rows in calls of 32768 into the first
+//! 32768 rows of each column (which stay in L2), so both see the same machine phases; prints
+//! the best of each and the median pairwise ratio. Calls of 32768 rows never stream their
+//! outputs (`lookup::STREAM_ROWS`).
 use tempsample_core::episodes::EpisodeTable;
 use tempsample_core::mixture::Mixture;
 use tempsample_core::sampler::{IndexSampler, SampleOut, SamplerConfig};
@@ -34,19 +40,51 @@ fn main() {
     };
     let s = IndexSampler::new(table, mix, config).unwrap();
     let (mut a, mut b, mut c, mut d) = (vec![1i64; n], vec![1; n], vec![1; n], vec![1; n]);
+    let mut draw = |start: u64, rows: usize| {
+        s.sample_into(
+            start,
+            SampleOut {
+                task_index: &mut a[..rows],
+                episode_index: &mut b[..rows],
+                frame_index: &mut c[..rows],
+                index: &mut d[..rows],
+            },
+        )
+        .unwrap()
+    };
+    if std::env::var_os("OUTPUT_COST").is_some() {
+        const SMALL: usize = 32768;
+        let n = n / SMALL * SMALL;
+        let mut times = [vec![], vec![]];
+        for call in 0..60u64 {
+            let g = call * n as u64;
+            let t = std::time::Instant::now();
+            if call % 2 == 0 {
+                draw(g, n);
+            } else {
+                for piece in 0..(n / SMALL) as u64 {
+                    draw(g + piece * SMALL as u64, SMALL);
+                }
+            }
+            if call >= 2 {
+                times[call as usize % 2].push(t.elapsed().as_nanos() as f64 / n as f64);
+            }
+        }
+        let best = |v: &[f64]| v.iter().cloned().fold(f64::MAX, f64::min);
+        let mut ratios: Vec<f64> = times[0].iter().zip(&times[1]).map(|(a, b)| b / a).collect();
+        ratios.sort_by(f64::total_cmp);
+        println!(
+            "all at once {:.1} ns, in L2-sized calls {:.1} ns; median ratio {:.3}",
+            best(&times[0]),
+            best(&times[1]),
+            ratios[ratios.len() / 2]
+        );
+        return;
+    }
     let mut best = f64::MAX;
     for call in 0..9u64 {
         let t = std::time::Instant::now();
-        s.sample_into(
-            call * n as u64,
-            SampleOut {
-                task_index: &mut a,
-                episode_index: &mut b,
-                frame_index: &mut c,
-                index: &mut d,
-            },
-        )
-        .unwrap();
+        draw(call * n as u64, n);
         best = best.min(t.elapsed().as_nanos() as f64 / n as f64);
     }
     println!("{best:.1} ns");
