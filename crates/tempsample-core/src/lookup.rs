@@ -80,12 +80,14 @@ const INDEX: usize = 3;
 
 /// Calls of at least this many rows on tables of at least `STREAM_TABLE_BYTES` write their
 /// outputs with non-temporal stores. Plain stores read each output line into the caches before
-/// writing it (a read for ownership); with a table much larger than L2 those reads compete with
+/// writing it (a read for ownership); with a table larger than L2 those reads compete with
 /// the table's own misses, and the lines push the table out of L2. On this VM non-temporal
 /// stores are capped at ~2 GB/s (~14 ns a row for the four columns), so they lose on small
-/// tables, where the plain stores run at 7-13 ns a row (BENCHMARKS.md, session 5).
+/// tables, where the plain stores run at 7-13 ns a row. Measured without replacement: slower
+/// at 10^5 episodes (a 1.9 MB table), faster from 2 * 10^5 (3.9 MB) up; this VM's cores have
+/// 2 MiB of L2 each (BENCHMARKS.md, session 5).
 pub(crate) const STREAM_ROWS: usize = 1 << 16;
-pub(crate) const STREAM_TABLE_BYTES: usize = 8 << 20;
+pub(crate) const STREAM_TABLE_BYTES: usize = 3 << 20;
 
 impl Block {
     /// Where the block's rows of output column `c` (`TASK`, ...) are written.
