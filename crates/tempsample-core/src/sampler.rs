@@ -408,7 +408,9 @@ impl IndexSampler {
         // Streaming the outputs paid off without replacement only: with replacement it made
         // fresh arrays slower (18.4 -> 23.2 ns at 10^6 episodes) and `out=` no faster, while
         // without it took 28.1 -> 16.3 (BENCHMARKS.md, session 5).
-        let stream = !self.config.replacement
+        // Elsewhere than x86-64 a streamed block would only be copied plainly: no gain.
+        let stream = cfg!(target_arch = "x86_64")
+            && !self.config.replacement
             && count >= lookup::STREAM_ROWS
             && self.table.memory_bytes() >= lookup::STREAM_TABLE_BYTES;
         if self.config.replacement {
@@ -577,7 +579,7 @@ struct PermutedFrames<'a> {
     block_first: usize,
     start: u64,
     task_base: u64,
-    cursors: Cursors,
+    cursors: Cursors<'a>,
     /// Permutations of the epochs this pass has entered; rows refer to them by index.
     perms: Vec<FeistelPermutation>,
     /// `perms` as the permutation kernel's register tables, while it has at most 16.
@@ -751,8 +753,9 @@ impl PermutedFrames<'_> {
 /// The tasks' places in their permutation streams during a pass, one entry per task in each
 /// column; `pos` and `slot` are padded to at least 16 entries so that the cursor kernel loads
 /// them as whole vectors (padding tasks are never drawn).
-struct Cursors {
-    frames: Vec<u64>,
+struct Cursors<'a> {
+    /// The tasks' sizes (the episode table's).
+    frames: &'a [u64],
     epoch: Vec<u64>,
     /// Position within the epoch (< frames).
     pos: Vec<u64>,
@@ -760,9 +763,9 @@ struct Cursors {
     slot: Vec<u64>,
 }
 
-impl Cursors {
+impl<'a> Cursors<'a> {
     /// From the tasks' draw counts so far.
-    fn new(cursors: &[u64], frames: &[u64]) -> Self {
+    fn new(cursors: &[u64], frames: &'a [u64]) -> Self {
         let padded = frames.len().max(simd::REGISTER_TASKS);
         let mut pos = vec![0; padded];
         let mut epoch = vec![0; frames.len()];
@@ -771,7 +774,7 @@ impl Cursors {
             pos[t] = cursor % n.max(1);
         }
         Self {
-            frames: frames.to_vec(),
+            frames,
             epoch,
             pos,
             slot: vec![simd::NO_SLOT; padded],
