@@ -7,8 +7,7 @@
 //! With `OUTPUT_COST=1` it measures what writing the outputs costs instead: 60 calls that
 //! alternate between all `N` rows at once and the same rows in calls of 32768 into the first
 //! 32768 rows of each column (which stay in L2), so both see the same machine phases; prints
-//! the best of each and the median pairwise ratio. Calls of 32768 rows never stream their
-//! outputs (`lookup::STREAM_ROWS`).
+//! the best of each and the median pairwise ratio.
 use tempsample_core::episodes::EpisodeTable;
 use tempsample_core::mixture::Mixture;
 use tempsample_core::sampler::{IndexSampler, SampleOut, SamplerConfig};

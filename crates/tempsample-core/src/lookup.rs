@@ -57,12 +57,8 @@ pub(crate) trait RowSource {
 pub(crate) struct Block {
     pub first_row: usize,
     len: usize,
-    /// The rows of the four output columns (task, episode, frame, index) in the outputs.
-    direct: [*mut i64; 4],
-    /// Whether the rows go to `out` first, to be streamed to the outputs once the block is
-    /// resolved (see [`flush`]), instead of straight to `direct`.
-    streamed: bool,
-    out: [[i64; BLOCK]; 4],
+    /// The block's rows of the four output columns (task, episode, frame, index).
+    columns: [*mut i64; 4],
     pub task: [u32; BLOCK],
     pub tag: [u32; BLOCK],
     /// The pending value, then the row's frame of its task.
@@ -72,40 +68,31 @@ pub(crate) struct Block {
     hi: [u32; BLOCK],
 }
 
-/// Columns of [`Block::out`].
+/// Output columns, in [`Block::column`] order.
 pub(crate) const TASK: usize = 0;
 const EPISODE: usize = 1;
 const FRAME: usize = 2;
 const INDEX: usize = 3;
 
-/// Calls of at least this many rows on tables of at least `STREAM_TABLE_BYTES` write their
-/// outputs with non-temporal stores. Plain stores read each output line into the caches before
-/// writing it (a read for ownership); with a table larger than L2 those reads compete with
-/// the table's own misses, and the lines push the table out of L2. On this VM non-temporal
-/// stores are capped at ~2 GB/s (~14 ns a row for the four columns), so they lose on small
-/// tables, where the plain stores run at 7-13 ns a row. Measured without replacement: slower
-/// at 10^5 episodes (a 1.9 MB table), faster from 2 * 10^5 (3.9 MB) up; this VM's cores have
-/// 2 MiB of L2 each (BENCHMARKS.md, session 5).
-pub(crate) const STREAM_ROWS: usize = 1 << 16;
-pub(crate) const STREAM_TABLE_BYTES: usize = 3 << 20;
+/// How far ahead of the rows being drawn the output lines are fetched for writing. A store to
+/// a line not in the caches first reads it (a read for ownership), and the core has few
+/// buffers for stores waiting on such reads: without the prefetches, writing the four columns
+/// was ~40% of a draw at 10^5 episodes, and drawing into columns that stay in L2 took
+/// 10.3 -> 6.2 ns. `prefetchw` fetches the lines in the exclusive state ahead of time
+/// (BENCHMARKS.md, session 6; 128-512 rows measured alike).
+const PREFETCH_ROWS: usize = 256;
 
 impl Block {
     /// Where the block's rows of output column `c` (`TASK`, ...) are written.
     #[inline(always)]
-    pub fn column(&mut self, c: usize) -> *mut i64 {
-        if self.streamed {
-            self.out[c].as_mut_ptr()
-        } else {
-            self.direct[c]
-        }
+    pub fn column(&self, c: usize) -> *mut i64 {
+        self.columns[c]
     }
 
     const EMPTY: Block = Block {
         first_row: 0,
         len: 0,
-        direct: [std::ptr::null_mut(); 4],
-        streamed: false,
-        out: [[0; BLOCK]; 4],
+        columns: [std::ptr::null_mut(); 4],
         task: [0; BLOCK],
         tag: [0; BLOCK],
         k: [0; BLOCK],
@@ -127,22 +114,17 @@ pub(crate) unsafe fn fill_rows(
     rows: std::ops::Range<usize>,
     source: &mut impl RowSource,
     vector: bool,
-    stream: bool,
 ) {
     let table = table.view();
     let outs = *outs;
+    let prefetch_outputs = has_prefetchw();
     let blocks = rows.len().div_ceil(BLOCK);
     let mut ring = [Block::EMPTY, Block::EMPTY, Block::EMPTY];
     for b in 0..blocks + 2 {
         if b >= 2 {
             let block = &mut ring[(b - 2) % 3];
             // SAFETY: the block was staged from in-range draws; its rows are ours.
-            unsafe {
-                resolve(&table, block, vector);
-                if stream {
-                    flush(&outs, block);
-                }
-            }
+            unsafe { resolve(&table, block, vector) };
         }
         if b >= 1 && b <= blocks {
             // SAFETY: the block's slots come from guide_slot of in-range draws.
@@ -156,8 +138,15 @@ pub(crate) unsafe fn fill_rows(
             block.len = len;
             let columns = [outs.task, outs.episode, outs.frame, outs.index];
             // SAFETY: rows first..first + len are in bounds and ours (the contract).
-            block.direct = columns.map(|c| unsafe { c.as_mut_ptr().add(first) });
-            block.streamed = stream;
+            block.columns = columns.map(|c| unsafe { c.as_mut_ptr().add(first) });
+            if prefetch_outputs && first + PREFETCH_ROWS + BLOCK <= rows.end {
+                for column in block.columns {
+                    // Whole lines of the block PREFETCH_ROWS ahead (BLOCK is a multiple of 8).
+                    for line in (0..BLOCK).step_by(8) {
+                        prefetch_write(column.wrapping_add(PREFETCH_ROWS + line));
+                    }
+                }
+            }
             source.begin_block(first, len);
             if len == BLOCK && source.draw_block(block) {
                 continue;
@@ -179,13 +168,6 @@ pub(crate) unsafe fn fill_rows(
                 block.slot[j] = slot;
             }
         }
-    }
-    // Non-temporal stores are weakly ordered: make them visible before the caller reads the
-    // outputs or hands them to another thread.
-    #[cfg(target_arch = "x86_64")]
-    if stream {
-        // SAFETY: `sfence` only orders stores.
-        unsafe { core::arch::x86_64::_mm_sfence() };
     }
 }
 
@@ -277,59 +259,28 @@ unsafe fn resolve_row(table: &LookupView<'_>, block: &mut Block, j: usize) {
     }
 }
 
-/// Copies a resolved streamed block's four columns to the outputs, with non-temporal stores
-/// where the CPU has them (see [`STREAM_ROWS`]).
-///
-/// # Safety
-/// The block's rows are in bounds of the outputs and ours alone.
-#[inline(always)]
-unsafe fn flush(outs: &Outputs<'_>, block: &Block) {
-    let (first, len) = (block.first_row, block.len.min(BLOCK));
-    let columns = [outs.task, outs.episode, outs.frame, outs.index];
-    for (column, values) in columns.iter().zip(&block.out) {
-        // SAFETY: rows first..first + len are in bounds and ours (the contract).
-        let dst = unsafe { column.as_mut_ptr().add(first) };
-        // SAFETY: as above; the block's columns and the outputs do not overlap.
-        #[cfg(target_arch = "x86_64")]
-        unsafe {
-            stream_rows(values.as_ptr(), dst, len)
-        };
-        // SAFETY: as above.
-        #[cfg(not(target_arch = "x86_64"))]
-        unsafe {
-            std::ptr::copy_nonoverlapping(values.as_ptr(), dst, len)
-        };
+/// Whether the CPU has `prefetchw` (CPUID 0x8000_0001, ECX bit 8: PRFCHW / 3DNowPrefetch).
+/// Older Intel cores treat the opcode as a NOP, but checking costs nothing.
+fn has_prefetchw() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        *HAS.get_or_init(|| core::arch::x86_64::__cpuid(0x8000_0001).ecx & (1 << 8) != 0)
     }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
 }
 
-/// Copies `len` values to `dst`: the whole cache lines of the destination with non-temporal
-/// stores (no read for ownership, no cache pollution), the partial lines at either end with
-/// plain stores (the next block completes them while the line is still cached).
-///
-/// # Safety
-/// `src` is valid for `len` reads and `dst` for `len` writes; they do not overlap.
-#[cfg(target_arch = "x86_64")]
+/// Fetches the line at `ptr` for writing (only a hint: any address is fine).
 #[inline(always)]
-unsafe fn stream_rows(src: *const i64, dst: *mut i64, len: usize) {
-    use core::arch::x86_64::{__m128i, _mm_loadu_si128, _mm_stream_si128};
-    const PER_LINE: usize = 64 / 8;
-    let misaligned = (dst as usize % 64) / 8;
-    let head = ((PER_LINE - misaligned) % PER_LINE).min(len);
-    let lines = (len - head) / PER_LINE;
-    // SAFETY: every index below is < len (the contract); the line stores write dst rows
-    // head + 8l .. head + 8l + 8, which start on a 64-byte boundary (16-byte aligned stores).
+fn prefetch_write(ptr: *mut i64) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: a prefetch never faults, whatever the address; it writes nothing.
     unsafe {
-        std::ptr::copy_nonoverlapping(src, dst, head);
-        for l in 0..lines {
-            let row = head + l * PER_LINE;
-            for q in 0..4 {
-                let v = _mm_loadu_si128(src.add(row + 2 * q) as *const __m128i);
-                _mm_stream_si128(dst.add(row + 2 * q) as *mut __m128i, v);
-            }
-        }
-        let done = head + lines * PER_LINE;
-        std::ptr::copy_nonoverlapping(src.add(done), dst.add(done), len - done);
-    }
+        core::arch::asm!("prefetchw [{0}]", in(reg) ptr, options(nostack, preserves_flags, readonly))
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = ptr;
 }
 
 #[inline(always)]
@@ -370,12 +321,11 @@ mod tests {
             let t = i % 3;
             (t, (i as u64 * 7919) % table.task_frames()[t])
         };
-        // Streamed rows start at every offset within a cache line (first = 0..8 and the
-        // columns' own alignment), so the partial lines at both ends are covered.
+        // Rows start at several offsets within a cache line; calls longer than
+        // PREFETCH_ROWS + BLOCK also prefetch their output lines ahead.
         let cases = [false, crate::simd::available()]
             .into_iter()
-            .flat_map(|vector| [(vector, false), (vector, true)])
-            .flat_map(|(vector, stream)| {
+            .flat_map(|vector| {
                 [
                     (0usize, 0usize),
                     (0, 1),
@@ -388,9 +338,9 @@ mod tests {
                     (2, 1001),
                     (6, 6),
                 ]
-                .map(|(first, n)| (vector, stream, first, n))
+                .map(|(first, n)| (vector, first, n))
             });
-        for (vector, stream, first, n) in cases {
+        for (vector, first, n) in cases {
             let rows = first..first + n;
             let total = first + n + 2;
             let mut cols = [
@@ -428,7 +378,7 @@ mod tests {
                     calls: &mut calls,
                 };
                 // SAFETY: rows are in bounds, queries in range, and this test is single-threaded.
-                unsafe { fill_rows(&table, &outs, rows.clone(), &mut source, vector, stream) };
+                unsafe { fill_rows(&table, &outs, rows.clone(), &mut source, vector) };
             }
             assert_eq!(calls, rows.clone().collect::<Vec<_>>());
             for row in 0..total {

@@ -11,7 +11,7 @@ use crate::alias::{AliasTable, AliasView};
 use crate::episodes::{EpisodeTable, LookupView};
 use crate::error::{Result, SampleError};
 use crate::huge_pages::{assume_init_vec, uninit_vec};
-use crate::lookup::{self, fill_rows, Block, Outputs, RowSource, BLOCK};
+use crate::lookup::{fill_rows, Block, Outputs, RowSource, BLOCK};
 use crate::mixture::{Mixture, MixtureKind};
 use crate::parallel::{for_each_chunk, for_each_range, split, SharedSlice};
 use crate::permutation::FeistelPermutation;
@@ -405,14 +405,6 @@ impl IndexSampler {
             return Ok(());
         }
         let tables = self.tables_for_range(start, end)?;
-        // Streaming the outputs paid off without replacement only: with replacement it made
-        // fresh arrays slower (18.4 -> 23.2 ns at 10^6 episodes) and `out=` no faster, while
-        // without it took 28.1 -> 16.3 (BENCHMARKS.md, session 5).
-        // Elsewhere than x86-64 a streamed block would only be copied plainly: no gain.
-        let stream = cfg!(target_arch = "x86_64")
-            && !self.config.replacement
-            && count >= lookup::STREAM_ROWS
-            && self.table.memory_bytes() >= lookup::STREAM_TABLE_BYTES;
         if self.config.replacement {
             let task_frames = self.table.task_frames();
             let (task_base, frame_base) = (self.task_base, self.frame_base);
@@ -429,7 +421,7 @@ impl IndexSampler {
                 };
                 // SAFETY: the rows of `range` are in bounds and belong to this range only; the
                 // source's draws are in range (see UniformFrames).
-                unsafe { fill_rows(&self.table, &outs, range, &mut source, self.simd, stream) };
+                unsafe { fill_rows(&self.table, &outs, range, &mut source, self.simd) };
             });
             return Ok(());
         }
@@ -478,16 +470,7 @@ impl IndexSampler {
             };
             // SAFETY: the rows of `range` are in bounds and belong to this chunk only; the
             // source's draws are in range (see PermutedFrames).
-            unsafe {
-                fill_rows(
-                    &self.table,
-                    &outs,
-                    range,
-                    &mut source,
-                    vector_resolve,
-                    stream,
-                )
-            };
+            unsafe { fill_rows(&self.table, &outs, range, &mut source, vector_resolve) };
             if c == chunks.len() - 1 {
                 *end_cursors.lock().unwrap_or_else(|e| e.into_inner()) = source.cursors.values();
             }

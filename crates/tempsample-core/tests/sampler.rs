@@ -415,16 +415,13 @@ fn episode_ids_above_2_pow_24() {
     }
 }
 
-/// Big calls on big tables without replacement write their outputs with non-temporal stores
-/// (lookup::flush): the same rows as calls small enough to write them directly (with
-/// replacement both write directly).
+/// One big call (split over threads, its output lines prefetched ahead) gives the same rows as
+/// many small calls, with and without replacement.
 #[test]
-fn streamed_outputs_match_direct_writes() {
-    // 600k episodes: a table of ~12 MB, above the 3 MiB streaming threshold.
-    let lengths: Vec<i64> = (0..600_000).map(|e| 20 + (e * 7) % 61).collect();
-    let tasks: Vec<i64> = (0..600_000).map(|e| (e * 13) % 7).collect();
+fn big_calls_match_small_calls() {
+    let lengths: Vec<i64> = (0..200_000).map(|e| 20 + (e * 7) % 61).collect();
+    let tasks: Vec<i64> = (0..200_000).map(|e| (e * 13) % 7).collect();
     let table = EpisodeTable::new(&lengths, &tasks, None).unwrap();
-    assert!(table.memory_bytes() >= 3 << 20, "{}", table.memory_bytes());
     let sizes: Vec<f64> = table.task_frames().iter().map(|&x| x as f64).collect();
     let mixture = Mixture::proportional(&sizes).unwrap();
     for replacement in [true, false] {
