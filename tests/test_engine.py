@@ -225,6 +225,38 @@ def test_sample_into_out_arrays(replacement):
         np.testing.assert_array_equal(out[k], v, err_msg=k)
 
 
+@pytest.mark.parametrize("replacement", [True, False])
+def test_fresh_columns_reuse_dead_results_only(replacement):
+    """Big fresh columns reuse the buffers of dead results (column_pool): the values are the
+    same as into out=, and a result still referenced (here through a view or a tensor-like
+    buffer export) is never handed out again."""
+    lengths, tasks = table()
+    m = ts.TaskMixture.temperature(SIZES, ts.Schedule.cosine(1, 5))
+    s = ts.IndexSampler(lengths, tasks, m, 10**7, seed=4, replacement=replacement)
+    n = 300_000  # 2.4 MB a column: above the pool's 1 MiB threshold
+    keys = ("task_index", "episode_index", "frame_index", "index")
+    first = s.sample(0, n)
+    view = first["index"][5:]
+    exported = memoryview(first["frame_index"])
+    kept = {"index": view.copy(), "frame_index": np.asarray(exported).copy()}
+    del first
+    for call in range(1, 4):
+        got = s.sample(call * n, n)
+        out = {k: np.full(n, -1, np.int64) for k in keys}
+        s.sample(call * n, n, out=out)
+        for k in keys:
+            np.testing.assert_array_equal(got[k], out[k], err_msg=f"call {call} {k}")
+            assert got[k].flags.writeable and got[k].flags.c_contiguous
+        tasks_only = s.sample_tasks(call * n, n)
+        np.testing.assert_array_equal(tasks_only, out["task_index"])
+        del got, tasks_only
+    np.testing.assert_array_equal(view, kept["index"])
+    np.testing.assert_array_equal(np.asarray(exported), kept["frame_index"])
+    # Pickling copies the data out of the pooled buffer.
+    again = pickle.loads(pickle.dumps(s.sample(0, n)))
+    np.testing.assert_array_equal(again["index"][5:], kept["index"])
+
+
 def test_sample_out_errors_name_the_field():
     lengths, tasks = table()
     s = ts.IndexSampler(lengths, tasks, ts.TaskMixture.uniform(SIZES), 100)

@@ -1,5 +1,6 @@
 //! Python classes over the sampling engine: Schedule, TaskMixture, IndexSampler.
 
+use crate::column_pool;
 use crate::convert::{f64_vec, i64_vec, non_negative};
 use crate::errors::{py_error, IntoPy};
 use numpy::{PyArray1, PyArrayMethods};
@@ -306,6 +307,35 @@ pub struct IndexSampler {
     mixture: Py<TaskMixture>,
 }
 
+impl IndexSampler {
+    /// Samples `start .. start + count` into four columns (task, episode, frame, index) of at
+    /// least `count` elements: pooled buffers where the pool has four that fit, else new ones.
+    fn fresh_columns(&self, start: u64, count: usize) -> tempsample_core::Result<Vec<Vec<i64>>> {
+        let Some(mut cols) = column_pool::take(4, count) else {
+            return Ok(self.inner.sample_vecs(start, count)?.into());
+        };
+        let [t, e, f, i] = &mut cols[..] else {
+            unreachable!("four columns")
+        };
+        let result = self.inner.sample_into(
+            start,
+            SampleOut {
+                task_index: &mut t[..count],
+                episode_index: &mut e[..count],
+                frame_index: &mut f[..count],
+                index: &mut i[..count],
+            },
+        );
+        match result {
+            Ok(()) => Ok(cols),
+            Err(err) => {
+                cols.into_iter().for_each(column_pool::give);
+                Err(err)
+            }
+        }
+    }
+}
+
 #[pymethods]
 impl IndexSampler {
     #[new]
@@ -355,7 +385,9 @@ impl IndexSampler {
     /// `task_index, episode_index, frame_index` (within the episode) and `index` (global frame id).
     ///
     /// `out`: a dict with those four keys holding contiguous 1-D int64 arrays of length `count`,
-    /// filled in place and returned (saves allocating, and faulting in, fresh arrays per call).
+    /// filled in place and returned (saves allocating fresh arrays per call). Fresh columns of
+    /// 1 MiB or more reuse the memory of earlier results once those arrays (and every view of
+    /// them) are gone; up to 128 MiB of it is kept for that.
     #[pyo3(signature = (start, count, out=None))]
     fn sample<'py>(
         &self,
@@ -367,11 +399,12 @@ impl IndexSampler {
         let start = non_negative(start, "start")?;
         let count = non_negative(count, "count")? as usize;
         let Some(dict) = out else {
-            // Fresh columns: allocated and filled without the GIL, handed to numpy uncopied.
-            let cols = py.detach(|| self.inner.sample_vecs(start, count)).py()?;
+            // Fresh columns: filled without the GIL, handed to numpy uncopied; big ones reuse
+            // the buffers of earlier results (column_pool).
+            let cols = py.detach(|| self.fresh_columns(start, count)).py()?;
             let result = PyDict::new(py);
             for (name, col) in OUTPUT_NAMES.iter().zip(cols) {
-                result.set_item(name, PyArray1::from_vec(py, col))?;
+                result.set_item(name, column_pool::into_array(py, col, count)?)?;
             }
             return Ok(result);
         };
@@ -428,13 +461,12 @@ impl IndexSampler {
     ) -> PyResult<Bound<'py, PyArray1<i64>>> {
         let start = non_negative(start, "start")?;
         let count = non_negative(count, "count")? as usize;
-        let arr = PyArray1::zeros(py, count, false);
-        {
-            let mut view = arr.readwrite();
-            let out = view.as_slice_mut().expect("fresh arrays are contiguous");
-            py.detach(|| self.inner.sample_tasks(start, out)).py()?;
-        }
-        Ok(arr)
+        let mut column = column_pool::take(1, count)
+            .and_then(|mut c| c.pop())
+            .unwrap_or_else(|| vec![0; count]);
+        py.detach(|| self.inner.sample_tasks(start, &mut column[..count]))
+            .py()?;
+        column_pool::into_array(py, column, count)
     }
 
     /// Per-task draw counts (int64) over samples `start .. end`.

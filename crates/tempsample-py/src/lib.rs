@@ -2,6 +2,7 @@
 
 use pyo3::prelude::*;
 
+mod column_pool;
 mod convert;
 mod engine;
 mod errors;
