@@ -51,7 +51,7 @@ pub fn take(n: usize, len: usize) -> Option<Vec<Vec<i64>>> {
 /// Keeps `buffer` for a later [`take`], within the pool's budget.
 pub fn give(buffer: Vec<i64>) {
     let bytes = buffer.len() * 8;
-    if bytes < MIN_POOLED_BYTES || bytes > POOL_BYTES / 4 {
+    if !(MIN_POOLED_BYTES..=POOL_BYTES / 4).contains(&bytes) {
         return;
     }
     let mut pool = pool();
