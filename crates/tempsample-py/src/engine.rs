@@ -309,15 +309,21 @@ pub struct IndexSampler {
 
 impl IndexSampler {
     /// Samples `start .. start + count` into four columns (task, episode, frame, index) of at
-    /// least `count` elements: pooled buffers where the pool has four that fit, else new ones.
-    fn fresh_columns(&self, start: u64, count: usize) -> tempsample_core::Result<Vec<Vec<i64>>> {
-        let Some(mut cols) = column_pool::take(4, count) else {
+    /// least `count` elements: `pooled` where the pool had four that fit, else new ones. Runs
+    /// without the GIL; the pool itself is only touched with it held (see `sample`).
+    fn fresh_columns(
+        &self,
+        start: u64,
+        count: usize,
+        pooled: &mut Option<Vec<Vec<i64>>>,
+    ) -> tempsample_core::Result<Vec<Vec<i64>>> {
+        let Some(cols) = pooled else {
             return Ok(self.inner.sample_vecs(start, count)?.into());
         };
         let [t, e, f, i] = &mut cols[..] else {
             unreachable!("four columns")
         };
-        let result = self.inner.sample_into(
+        self.inner.sample_into(
             start,
             SampleOut {
                 task_index: &mut t[..count],
@@ -325,14 +331,8 @@ impl IndexSampler {
                 frame_index: &mut f[..count],
                 index: &mut i[..count],
             },
-        );
-        match result {
-            Ok(()) => Ok(cols),
-            Err(err) => {
-                cols.into_iter().for_each(column_pool::give);
-                Err(err)
-            }
-        }
+        )?;
+        Ok(pooled.take().expect("checked above"))
     }
 }
 
@@ -386,8 +386,8 @@ impl IndexSampler {
     ///
     /// `out`: a dict with those four keys holding contiguous 1-D int64 arrays of length `count`,
     /// filled in place and returned (saves allocating fresh arrays per call). Fresh columns of
-    /// 1 MiB or more reuse the memory of earlier results once those arrays (and every view of
-    /// them) are gone; up to 128 MiB of it is kept for that.
+    /// 1 to 32 MiB (2^17 to 2^22 rows) reuse the memory of earlier results once those arrays
+    /// (and every view of them) are gone; up to 128 MiB of it is kept for that.
     #[pyo3(signature = (start, count, out=None))]
     fn sample<'py>(
         &self,
@@ -400,8 +400,12 @@ impl IndexSampler {
         let count = non_negative(count, "count")? as usize;
         let Some(dict) = out else {
             // Fresh columns: filled without the GIL, handed to numpy uncopied; big ones reuse
-            // the buffers of earlier results (column_pool).
-            let cols = py.detach(|| self.fresh_columns(start, count)).py()?;
+            // the buffers of earlier results (column_pool). The pool is only touched with the
+            // GIL held: a fork (which holds the GIL) never copies its lock while taken.
+            let mut pooled = column_pool::take(4, count);
+            let cols = py.detach(|| self.fresh_columns(start, count, &mut pooled));
+            pooled.into_iter().flatten().for_each(column_pool::give);
+            let cols = cols.py()?;
             let result = PyDict::new(py);
             for (name, col) in OUTPUT_NAMES.iter().zip(cols) {
                 result.set_item(name, column_pool::into_array(py, col, count)?)?;
