@@ -233,15 +233,29 @@ def test_fresh_columns_reuse_dead_results_only(replacement):
     lengths, tasks = table()
     m = ts.TaskMixture.temperature(SIZES, ts.Schedule.cosine(1, 5))
     s = ts.IndexSampler(lengths, tasks, m, 10**7, seed=4, replacement=replacement)
-    n = 300_000  # 2.4 MB a column: above the pool's 1 MiB threshold
+    n = 345_679  # 2.8 MB a column: above the pool's 1 MiB threshold
     keys = ("task_index", "episode_index", "frame_index", "index")
     first = s.sample(0, n)
+    seen = {first[k].ctypes.data for k in keys}
     view = first["index"][5:]
     exported = memoryview(first["frame_index"])
+    live = {first["index"].ctypes.data, first["frame_index"].ctypes.data}
     kept = {"index": view.copy(), "frame_index": np.asarray(exported).copy()}
+    # Earlier tests' buffers could fill the pool's budget and be evicted mid-test.
+    ts._core._column_pool_clear()
     del first
+    # Two of the four columns are still referenced: only the other two go to the pool.
+    assert ts._core._column_pool_bytes() == 2 * n * 8
     for call in range(1, 4):
+        before = ts._core._column_pool_bytes()
         got = s.sample(call * n, n)
+        pointers = {got[k].ctypes.data for k in keys}
+        assert not pointers & live
+        if call >= 2:
+            # The previous result's four buffers (or the first's two and two of it).
+            assert ts._core._column_pool_bytes() == before - 4 * n * 8
+            assert pointers <= seen
+        seen |= pointers
         out = {k: np.full(n, -1, np.int64) for k in keys}
         s.sample(call * n, n, out=out)
         for k in keys:

@@ -122,6 +122,10 @@ def rank_slice(
     step: int, global_batch_size: int, world_size: int, rank: int
 ) -> Tuple[int, int]: ...
 
+# -- test hooks of the fresh-column pool (not public API) --
+def _column_pool_bytes() -> int: ...
+def _column_pool_clear() -> None: ...
+
 # -- store (wrapped by tempsample_rs.store.Store / StoreWriter) --------------------------------
 
 STORE_FORMAT_NAME: str

@@ -62,6 +62,18 @@ pub fn give(buffer: Vec<i64>) {
     }
 }
 
+/// Bytes the pool holds now (for tests and debugging; not public API).
+#[pyfunction]
+pub fn _column_pool_bytes() -> usize {
+    pool().iter().map(|b| b.len() * 8).sum()
+}
+
+/// Frees every buffer the pool holds (for tests; not public API).
+#[pyfunction]
+pub fn _column_pool_clear() {
+    pool().clear();
+}
+
 /// Owner of a column's memory while numpy arrays use it; hands the buffer back to the pool
 /// when the last of them is gone.
 #[pyclass(module = "tempsample_rs._core", frozen)]

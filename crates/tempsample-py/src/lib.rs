@@ -13,6 +13,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add("SAMPLER_FORMAT", tempsample_core::sampler::SAMPLER_FORMAT)?;
     m.add("VECTOR_KERNELS", tempsample_core::simd::available())?;
+    m.add_function(wrap_pyfunction!(column_pool::_column_pool_bytes, m)?)?;
+    m.add_function(wrap_pyfunction!(column_pool::_column_pool_clear, m)?)?;
     engine::register(m)?;
     store::register(m)?;
     Ok(())
