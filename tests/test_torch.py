@@ -74,6 +74,25 @@ def test_worker_count_does_not_change_the_stream(small_store, num_workers):
         np.testing.assert_array_equal(a, b)
 
 
+def test_worker_batches_equal_in_process_batches(small_store):
+    """Workers pack each batch into one storage; the main process wraps the arrays as they are.
+    Every tensor must come out the same either way."""
+
+    def batches(num_workers):
+        loader = torch.utils.data.DataLoader(
+            make_ds(small_store), batch_size=None, num_workers=num_workers
+        )
+        return {int(b["step"]): b for b in loader}
+
+    ref, got = batches(0), batches(2)
+    assert sorted(ref) == sorted(got) == list(range(STEPS))
+    for step, b in got.items():
+        assert sorted(b) == sorted(ref[step])
+        for key, value in b.items():
+            assert value.dtype == ref[step][key].dtype and value.shape == ref[step][key].shape
+            assert torch.equal(value, ref[step][key]), (step, key)
+
+
 @pytest.mark.parametrize("world", [2, 3, 4])
 def test_union_over_ranks_is_the_single_process_stream(small_store, world):
     single = stream(make_ds(small_store, batch_size=BATCH))
