@@ -418,12 +418,15 @@ def test_vector_kernels_give_the_scalar_stream(tmp_path):
     code = (
         "import sys, numpy as np, tempsample_rs as ts\n"
         "rng = np.random.default_rng(0)\n"
-        "lengths = rng.integers(1, 300, 2000); tasks = rng.integers(0, 12, 2000)\n"
-        "m = ts.TaskMixture.temperature(ts.task_sizes(lengths, tasks), ts.Schedule.cosine(1, 5))\n"
         "out = {'vector': ts.VECTOR_KERNELS}\n"
-        "for r in (True, False):\n"
-        "    s = ts.IndexSampler(lengths, tasks, m, 10**6, seed=9, replacement=r)\n"
-        "    out[r] = s.sample(12_345, 200_000)\n"
+        # A small table and one of more than 2^16 episodes (once a separate path).
+        "for e in (2000, 100_000):\n"
+        "    lengths = rng.integers(1, 300, e); tasks = rng.integers(0, 12, e)\n"
+        "    sizes = ts.task_sizes(lengths, tasks)\n"
+        "    m = ts.TaskMixture.temperature(sizes, ts.Schedule.cosine(1, 5))\n"
+        "    for r in (True, False):\n"
+        "        s = ts.IndexSampler(lengths, tasks, m, 10**6, seed=9, replacement=r)\n"
+        "        out[(e, r)] = s.sample(12_345, 200_000)\n"
         "np.save(sys.argv[1], out, allow_pickle=True)\n"
     )
     results = {}
@@ -434,6 +437,6 @@ def test_vector_kernels_give_the_scalar_stream(tmp_path):
         results[simd] = np.load(path, allow_pickle=True).item()
     assert results["0"]["vector"] is False
     assert results["1"]["vector"] is ts.VECTOR_KERNELS
-    for r in (True, False):
-        for key, column in results["0"][r].items():
-            np.testing.assert_array_equal(column, results["1"][r][key], err_msg=f"{r} {key}")
+    for case in [(e, r) for e in (2000, 100_000) for r in (True, False)]:
+        for key, column in results["0"][case].items():
+            np.testing.assert_array_equal(column, results["1"][case][key], err_msg=f"{case} {key}")

@@ -29,9 +29,6 @@ pub const SAMPLER_FORMAT: u32 = 2;
 
 /// Default number of schedule segments over training.
 pub const DEFAULT_SEGMENTS: u64 = 1000;
-/// Without replacement, tables up to this many episodes (1 MiB of entries, half of this VM's
-/// L2) resolve their rows through the vector kernel.
-const VECTOR_RESOLVE_EPISODES: usize = 1 << 16;
 /// Below this many samples a call runs on the calling thread.
 const PARALLEL_THRESHOLD: usize = 1 << 16;
 const MAX_CACHED_TABLES: usize = 64;
@@ -448,10 +445,9 @@ impl IndexSampler {
                 .collect();
             chunk_cursors.push(next);
         }
-        // The vector resolve, without replacement, measured ~15% faster than rows at 10^3 to
-        // 3 * 10^4 episodes, mixed at 10^5, and up to 30% slower in some runs from 3 * 10^5 up
-        // (with replacement: faster at every size); see BENCHMARKS.md.
-        let vector_resolve = self.simd && self.table.num_episodes() <= VECTOR_RESOLVE_EPISODES;
+        // The vector resolve was once limited to small tables: without replacement it measured
+        // up to 30% slower from 3 * 10^5 episodes. Since the output lines are prefetched it is
+        // ~20% faster at every size measured (10^5 to 10^6; BENCHMARKS.md, session 6).
         let end_cursors: Mutex<Vec<u64>> = Mutex::new(base.clone());
         let task_frames = self.table.task_frames();
         for_each_chunk(&chunks, |c, range| {
@@ -470,7 +466,7 @@ impl IndexSampler {
             };
             // SAFETY: the rows of `range` are in bounds and belong to this chunk only; the
             // source's draws are in range (see PermutedFrames).
-            unsafe { fill_rows(&self.table, &outs, range, &mut source, vector_resolve) };
+            unsafe { fill_rows(&self.table, &outs, range, &mut source, self.simd) };
             if c == chunks.len() - 1 {
                 *end_cursors.lock().unwrap_or_else(|e| e.into_inner()) = source.cursors.values();
             }
