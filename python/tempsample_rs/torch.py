@@ -291,7 +291,7 @@ class TemperatureSampledDataset(IterableDataset):
     def _batch_tensors(self, step: int) -> Dict[str, torch.Tensor]:
         """The batch as tensors. In a DataLoader worker they are views of one storage, so the
         worker ships one shared-memory segment per batch instead of one per array. In the main
-        process that layout only costs time (~40 us a batch of 256 windows: the storage, the
+        process that layout only costs time (40-80 us a batch of 256 windows: the storage, the
         views and the checks of `out`), so the arrays are wrapped as they are."""
         if get_worker_info() is None:
             return {k: torch.from_numpy(v) for k, v in self.batch_arrays(step).items()}
