@@ -283,8 +283,9 @@ fn prefetch_write(ptr: *mut i64) {
     let _ = ptr;
 }
 
+/// Fetches the line at `ptr` into the caches for reading (only a hint: any address is fine).
 #[inline(always)]
-fn prefetch<T>(ptr: *const T) {
+pub(crate) fn prefetch<T>(ptr: *const T) {
     #[cfg(target_arch = "x86_64")]
     // SAFETY: a prefetch is only a hint; it never faults, whatever the address.
     unsafe {

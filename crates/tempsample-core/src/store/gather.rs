@@ -383,16 +383,40 @@ impl Store {
             if p.deltas.is_none() {
                 // Consecutive ids mostly share a shard: look its tensor up only on a change.
                 let (row, mut shard, mut data) = (p.row, u32::MAX, &[][..]);
-                for (l, dst) in locs.iter().zip(p.out.chunks_exact_mut(row)) {
-                    if l.shard != shard {
-                        shard = l.shard;
-                        data = self.tensor(src.shard(shard), shard, p.feature);
+                let rows: Vec<&[u8]> = locs
+                    .iter()
+                    .map(|l| {
+                        if l.shard != shard {
+                            shard = l.shard;
+                            data = self.tensor(src.shard(shard), shard, p.feature);
+                        }
+                        let at = (l.base + l.frame) as usize * row;
+                        &data[at..at + row]
+                    })
+                    .collect();
+                for (i, dst) in p.out.chunks_exact_mut(row).enumerate() {
+                    if let Some(ahead) = rows.get(i + PREFETCH_IDS) {
+                        prefetch_bytes(ahead);
                     }
-                    let at = (l.base + l.frame) as usize * row;
-                    dst.copy_from_slice(&data[at..at + row]);
+                    dst.copy_from_slice(rows[i]);
                 }
             } else {
+                let deltas = p.deltas.unwrap_or(&[0]);
+                let (lowest, highest) = deltas
+                    .iter()
+                    .fold((i64::MAX, i64::MIN), |(a, b), &d| (a.min(d), b.max(d)));
                 for (i, l) in locs.iter().enumerate() {
+                    if let Some(ahead) = locs.get(i + PREFETCH_IDS) {
+                        // The rows its window spans (clamped to its episode, as copied).
+                        let last = (ahead.len - 1) as i64;
+                        let frame = ahead.frame as i64;
+                        let first = frame.saturating_add(lowest).clamp(0, last) as u64;
+                        let end = frame.saturating_add(highest).clamp(0, last) as u64;
+                        let s = src.shard(ahead.shard);
+                        let span = (end - first + 1) as usize;
+                        let rb = self.row_bytes[p.feature];
+                        prefetch_bytes(row_slice(s, rb, p.feature, ahead.base + first, span));
+                    }
                     self.copy_window(src.shard(l.shard), l, i, p);
                 }
             }
@@ -469,6 +493,28 @@ impl Store {
         let rows = self.shard_frames[shard as usize] as usize;
         let at = s.offsets[feature] as usize;
         &map[at..at + rows * self.row_bytes[feature] as usize]
+    }
+}
+
+/// Ids ahead of the one being copied whose source rows are prefetched. Random rows of a store
+/// larger than the caches each miss; fetching several at once overlaps the misses
+/// (BENCHMARKS.md, store gather, session 6).
+const PREFETCH_IDS: usize = 4;
+/// Lines fetched per id at most: longer rows are read sequentially, which the hardware
+/// prefetcher already follows.
+const PREFETCH_LINES: usize = 16;
+
+/// Prefetches the cache lines of `bytes` (at most `PREFETCH_LINES`); only a hint, it never
+/// faults, even on a page of a mapped file that is not in memory.
+#[inline(always)]
+fn prefetch_bytes(bytes: &[u8]) {
+    let Some(last) = bytes.len().checked_sub(1) else {
+        return;
+    };
+    let start = bytes.as_ptr() as usize;
+    let (first_line, last_line) = (start / 64, (start + last) / 64);
+    for line in first_line..=last_line.min(first_line + PREFETCH_LINES - 1) {
+        crate::lookup::prefetch((line * 64) as *const u8);
     }
 }
 
