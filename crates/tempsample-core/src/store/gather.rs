@@ -383,22 +383,15 @@ impl Store {
             if p.deltas.is_none() {
                 // Consecutive ids mostly share a shard: look its tensor up only on a change.
                 let (row, mut shard, mut data) = (p.row, u32::MAX, &[][..]);
-                let rows: Vec<&[u8]> = locs
-                    .iter()
-                    .map(|l| {
-                        if l.shard != shard {
-                            shard = l.shard;
-                            data = self.tensor(src.shard(shard), shard, p.feature);
-                        }
-                        let at = (l.base + l.frame) as usize * row;
-                        &data[at..at + row]
-                    })
-                    .collect();
-                for (i, dst) in p.out.chunks_exact_mut(row).enumerate() {
-                    if let Some(ahead) = rows.get(i + PREFETCH_IDS) {
-                        prefetch_bytes(ahead);
+                // No prefetches here: they measured no faster for single rows, whose copies
+                // already keep the fill buffers busy (BENCHMARKS.md, store gather, session 6).
+                for (l, dst) in locs.iter().zip(p.out.chunks_exact_mut(row)) {
+                    if l.shard != shard {
+                        shard = l.shard;
+                        data = self.tensor(src.shard(shard), shard, p.feature);
                     }
-                    dst.copy_from_slice(rows[i]);
+                    let at = (l.base + l.frame) as usize * row;
+                    dst.copy_from_slice(&data[at..at + row]);
                 }
             } else {
                 let deltas = p.deltas.unwrap_or(&[0]);
@@ -496,8 +489,8 @@ impl Store {
     }
 }
 
-/// Ids ahead of the one being copied whose source rows are prefetched. Random rows of a store
-/// larger than the caches each miss; fetching several at once overlaps the misses
+/// Ids ahead of the one being copied whose window rows are prefetched. Random windows of a
+/// store larger than the caches each miss; fetching several at once overlaps the misses
 /// (BENCHMARKS.md, store gather, session 6).
 const PREFETCH_IDS: usize = 4;
 /// Lines fetched per id at most: longer rows are read sequentially, which the hardware
