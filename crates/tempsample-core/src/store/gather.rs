@@ -398,6 +398,7 @@ impl Store {
                 let (lowest, highest) = deltas
                     .iter()
                     .fold((i64::MAX, i64::MIN), |(a, b), &d| (a.min(d), b.max(d)));
+                let rb = self.row_bytes[p.feature];
                 for (i, l) in locs.iter().enumerate() {
                     if let Some(ahead) = locs.get(i + PREFETCH_IDS) {
                         // The rows its window spans (clamped to its episode, as copied).
@@ -407,7 +408,6 @@ impl Store {
                         let end = frame.saturating_add(highest).clamp(0, last) as u64;
                         let s = src.shard(ahead.shard);
                         let span = (end - first + 1) as usize;
-                        let rb = self.row_bytes[p.feature];
                         prefetch_bytes(row_slice(s, rb, p.feature, ahead.base + first, span));
                     }
                     self.copy_window(src.shard(l.shard), l, i, p);
