@@ -1,15 +1,18 @@
 """End-to-end DataLoader throughput: ours vs map-style baselines, side by side in one process.
 
-    python benchmarks/bench_torch.py [--frames 200000] [--batches 150]
+    python benchmarks/bench_torch.py [--frames 200000] [--batches 150] [--state-dim 38]
 
-Workload: state-only features (observation.state [38] float32, action [4] float32) with windows
+Workload: state-only features (observation.state [38] float32, or ``--state-dim``; 64 gives
+256 B rows; action [4] float32) with windows
 (history 2, horizon 16) and *_is_pad masks, batch 256, DataLoader with 0 and 2 workers.
 Baselines over the same data held in RAM:
   (a) a map-style Dataset with per-item ``__getitem__`` and ``WeightedRandomSampler`` (tau = 2
       weights per frame; it cannot follow a schedule);
   (b) the same data with a batched ``__getitems__`` fed by ``BatchSampler(WeightedRandomSampler)``.
 Ours: ``TemperatureSampledDataset`` with cosine 1 -> 5 (schedule + windows + pads).
-Also: the time to resume at step 10^6 (state_dict with cursors, load, first batch).
+Also: in process, the time per batch of the sampler + ``Store.gather`` as two calls against
+the dataset's one core call (sample + gather into one buffer), and the time to resume at step
+10^6 (state_dict with cursors, load, first batch).
 """
 
 from __future__ import annotations
@@ -27,6 +30,19 @@ from torch.utils.data import BatchSampler, DataLoader, Dataset, WeightedRandomSa
 
 OBS, ACT = 38, 4
 HIST, HORIZON, BATCH = [-1, 0], list(range(16)), 256
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor() or "unknown"
 
 
 def build_store(path: Path, frames: int) -> ts.Store:
@@ -123,11 +139,36 @@ def samples_per_second(loader, batches: int) -> float:
     return n / (time.perf_counter() - t0)
 
 
+def per_batch_us(ds: TemperatureSampledDataset, store: ts.Store, batches: int) -> tuple:
+    """Best of 5 rounds, us per batch in process: sampler + Store.gather + from_numpy as two
+    core calls, against the dataset's own batches (one core call + from_numpy)."""
+
+    def two_calls(step):
+        drawn = ds.sample_indices(step)
+        arrays = store.gather(
+            drawn["index"], deltas=ds.deltas, episode_index=drawn["episode_index"]
+        )
+        return {k: torch.from_numpy(v) for k, v in arrays.items()}
+
+    best = {"two": float("inf"), "one": float("inf")}
+    for _ in range(5):
+        for name, fn in (("two", two_calls), ("one", ds._batch_tensors)):
+            t0 = time.perf_counter()
+            for step in range(batches):
+                fn(step)
+            best[name] = min(best[name], (time.perf_counter() - t0) / batches * 1e6)
+    return best["two"], best["one"]
+
+
 def main() -> None:
+    global OBS
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=200_000)
     parser.add_argument("--batches", type=int, default=150)
+    parser.add_argument("--state-dim", type=int, default=OBS, help="float32 elements per state row")
     args = parser.parse_args()
+    OBS = args.state_dim
+    print(f"CPU: {cpu_model()}; vector kernels: {ts._core.VECTOR_KERNELS}; state row {OBS * 4} B")
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as tmp:
         store = build_store(Path(tmp) / "store", args.frames)
@@ -169,6 +210,19 @@ def main() -> None:
         for workers in [0, 2]:
             a, b, o = (results[(n, workers)] for n in ("a_per_item", "b_getitems", "ours"))
             print(f"| {workers} | {a:,.0f} | {b:,.0f} | {o:,.0f} | {o / a:.1f}x | {o / b:.2f}x |")
+
+        ds = TemperatureSampledDataset(
+            store,
+            "cosine:1:5",
+            batch_size=BATCH,
+            total_steps=steps,
+            deltas={"observation.state": HIST, "action": HORIZON},
+        )
+        two, one = per_batch_us(ds, store, args.batches)
+        print(
+            f"\nper batch in process (best of 5): sampler + Store.gather {two:.1f} us, one core "
+            f"call {one:.1f} us ({two / one:.2f}x)"
+        )
 
         # Resume at step 10^6 of a 2*10^6-step run.
         total = 2_000_000

@@ -191,3 +191,34 @@ class StoreCore:
 def verify_store(path: Any) -> List[str]: ...
 def default_gather_threads() -> int: ...
 def xxh3_file(path: Any) -> Tuple[int, int]: ...
+
+@final
+class BatchCore:
+    """One rank's batches sampled and gathered into one buffer per batch (torch glue)."""
+
+    def __new__(
+        cls,
+        store: StoreCore,
+        sampler: IndexSampler,
+        batch_size: int,
+        world_size: int,
+        rank: int,
+        features: Sequence[Tuple[str, Optional[Sequence[int]]]],
+    ) -> BatchCore: ...
+    @property
+    def layout(self) -> List[Tuple[str, str, List[int], int, int]]: ...
+    @property
+    def nbytes(self) -> int: ...
+    def fill(
+        self,
+        step: int,
+        buffer: npt.NDArray[np.uint8],
+        threads: Optional[int] = None,
+        gather: bool = True,
+    ) -> None: ...
+    def gather_into(self, buffer: npt.NDArray[np.uint8], threads: Optional[int] = None) -> None: ...
+    def batch(self, step: int, threads: Optional[int] = None) -> Dict[str, np.ndarray]: ...
+
+@final
+class BatchBuffer:
+    """Owner of a fresh batch's memory (the base of its arrays)."""

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch.utils.data import IterableDataset, Sampler, get_worker_info
 
-from tempsample_rs._core import IndexSampler, Schedule, TaskMixture, rank_slice
+from tempsample_rs._core import BatchCore, IndexSampler, Schedule, TaskMixture, rank_slice
 from tempsample_rs.errors import InvalidArgumentError, ResumeStateError
 from tempsample_rs.mixtures import task_sizes
 from tempsample_rs.stats import normalizer_for_store
@@ -49,6 +49,13 @@ STATE_VERSION = 1
 DEFAULT_SEGMENTS = 1000
 
 MixtureLike = Union[TaskMixture, Schedule, str, float, int]
+
+#: torch dtype of each numpy dtype name a batch holds.
+_TORCH_DTYPES = {
+    name: torch.from_numpy(np.empty(0, name)).dtype
+    for name in ("float16", "float32", "float64", "int8", "int16", "int32", "int64", "uint8")
+    + ("uint16", "uint32", "uint64", "bool")
+}
 
 
 def resolve_mixture(mixture: MixtureLike, sizes: np.ndarray) -> TaskMixture:
@@ -241,7 +248,8 @@ class TemperatureSampledDataset(IterableDataset):
         self._start_step = 0
         self._next_step = 0
         self._worker_resume: Optional[Dict[str, int]] = None
-        self._layout: Optional[Any] = None
+        self._core: Optional[BatchCore] = None
+        self._layout: List[Any] = []
 
     # -- stream --------------------------------------------------------------------------
 
@@ -272,55 +280,97 @@ class TemperatureSampledDataset(IterableDataset):
     ) -> Dict[str, np.ndarray]:
         """Batch ``step`` of this rank as numpy arrays (random access; no iterator state).
         ``out``: arrays from an earlier batch to fill in place (see ``Store.gather``)."""
-        drawn = self.sample_indices(step)
-        threads = self.gather_threads
-        if threads is None and get_worker_info() is not None:
-            threads = 1  # workers already run in parallel; don't oversubscribe the cores
-        batch = self.store.gather(
-            drawn["index"],
-            deltas=self.deltas,
-            features=self.features,
-            episode_index=drawn["episode_index"],
-            threads=threads,
-            out=out,
-        )
+        threads = self._threads()
+        if out is None and not self.store.is_remote:
+            # One core call: sample the rank's slice and gather it into one fresh buffer.
+            batch = dict(self._batch_core().batch(step, threads))
+        else:
+            drawn = self.sample_indices(step)
+            batch = self.store.gather(
+                drawn["index"],
+                deltas=self.deltas,
+                features=self.features,
+                episode_index=drawn["episode_index"],
+                threads=threads,
+                out=out,
+            )
         if self._normalizer is not None:
             batch = self._normalizer.normalize(batch, inplace=True)
         return batch
 
+    def _threads(self) -> Optional[int]:
+        if self.gather_threads is None and get_worker_info() is not None:
+            return 1  # workers already run in parallel; don't oversubscribe the cores
+        return self.gather_threads
+
+    def _batch_core(self) -> BatchCore:
+        """The core object that samples and gathers a batch in one call (built on first use,
+        so that each DataLoader worker builds its own after fork or unpickling)."""
+        if self._core is None:
+            names = self.store._select(self.features)
+            windows = self.store._windows(self.deltas, names, self.features is not None)
+            requests = [(n, windows[n].tolist() if n in windows else None) for n in names]
+            self._core = BatchCore(
+                self.store._core,
+                self.sampler,
+                self.batch_size,
+                self.world_size,
+                self.rank,
+                requests,
+            )
+            self._layout = [
+                (key, np.dtype(dtype), tuple(shape), off, n, _TORCH_DTYPES[dtype])
+                for key, dtype, shape, off, n in self._core.layout
+            ]
+        return self._core
+
+    def _fill(self, step: int, raw: np.ndarray) -> None:
+        """Samples and gathers batch ``step`` into the batch buffer ``raw``."""
+        core, threads = self._batch_core(), self._threads()
+        if not self.store.is_remote:
+            core.fill(step, raw, threads)
+            return
+        core.fill(step, raw, threads, gather=False)
+        key, dtype, shape, off, n, _ = next(s for s in self._layout if s[0] == "index")
+        index = raw[off : off + n].view(dtype)
+        with self.store._remote.acquire(self.store._shards_of(index)):
+            core.gather_into(raw, threads)
+
     def _batch_tensors(self, step: int) -> Dict[str, torch.Tensor]:
         """The batch as tensors. In a DataLoader worker they are views of one storage, so the
         worker ships one shared-memory segment per batch instead of one per array. In the main
-        process that layout only costs time (40-80 us a batch of 256 windows: the storage, the
-        views and the checks of `out`), so the arrays are wrapped as they are."""
+        process that layout only costs time (40-80 us a batch of 256 windows: the storage and
+        the views), so the batch's arrays (views of one core buffer) are wrapped as they are."""
         if get_worker_info() is None:
             return {k: torch.from_numpy(v) for k, v in self.batch_arrays(step).items()}
-        if self._layout is None:
-            arrays = self.batch_arrays(step)
-            layout, offset = [], 0
-            for key, a in arrays.items():
-                offset = -(-offset // 64) * 64
-                torch_dtype = torch.from_numpy(np.empty(0, a.dtype)).dtype
-                layout.append((key, a.dtype, a.shape, offset, a.nbytes, torch_dtype))
-                offset += a.nbytes
-            self._layout = (layout, offset)
-            return {k: torch.from_numpy(v) for k, v in arrays.items()}
-        layout, total = self._layout
-        storage = torch.empty(total, dtype=torch.uint8)
+        core = self._batch_core()
+        storage = torch.empty(core.nbytes, dtype=torch.uint8)
         raw = storage.numpy()
-        out = {
+        self._fill(step, raw)
+        batch: Dict[str, torch.Tensor] = {}
+        if self._normalizer is None:
+            for key, _, shape, off, n, torch_dtype in self._layout:
+                batch[key] = storage[off : off + n].view(torch_dtype).view(shape)
+            return batch
+        arrays = {
             key: raw[off : off + n].view(dtype).reshape(shape)
-            for key, dtype, shape, off, n, _ in layout
+            for key, dtype, shape, off, n, _ in self._layout
         }
-        arrays = self.batch_arrays(step, out=out)
-        batch = {}
-        for key, _, shape, off, n, torch_dtype in layout:
-            if arrays.get(key) is out[key]:
+        views = dict(arrays)
+        arrays = self._normalizer.normalize(arrays, inplace=True)
+        for key, _, shape, off, n, torch_dtype in self._layout:
+            if arrays.get(key) is views[key]:
                 batch[key] = storage[off : off + n].view(torch_dtype).view(shape)
         for key, value in arrays.items():
             if key not in batch:  # replaced after the gather (e.g. normalised): its own storage
                 batch[key] = torch.from_numpy(value)
         return batch
+
+    def __getstate__(self) -> Dict[str, Any]:
+        # The core batch object holds raw store handles; a spawned worker builds its own.
+        state = dict(self.__dict__)
+        state["_core"] = None
+        return state
 
     def _prefetch_shards(self, step: int) -> List[int]:
         """Shards batch ``step`` of this rank reads (windows stay inside their episode, so

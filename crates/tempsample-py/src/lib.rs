@@ -2,6 +2,7 @@
 
 use pyo3::prelude::*;
 
+mod batch;
 mod column_pool;
 mod convert;
 mod engine;
@@ -17,5 +18,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(column_pool::_column_pool_clear, m)?)?;
     engine::register(m)?;
     store::register(m)?;
+    batch::register(m)?;
     Ok(())
 }

@@ -17,7 +17,7 @@ use tempsample_core::store::{
 use crate::errors::py_error;
 
 /// Maps each core variant to its class in `tempsample_rs.errors`.
-fn to_py(e: StoreError) -> PyErr {
+pub fn store_error(e: StoreError) -> PyErr {
     let class = match &e {
         StoreError::NotFound { .. } => "StoreNotFoundError",
         StoreError::ShardNotPresent { .. } => "ShardNotPresentError",
@@ -74,7 +74,7 @@ impl StoreWriterCore {
         fsync: bool,
         stats: bool,
     ) -> PyResult<Self> {
-        let schema = Schema::from_json(features_json).map_err(to_py)?;
+        let schema = Schema::from_json(features_json).map_err(store_error)?;
         let opts = WriterOptions {
             shard_bytes,
             allow_nan,
@@ -86,7 +86,7 @@ impl StoreWriterCore {
         let p = path.clone();
         let writer = py
             .detach(move || StoreWriter::create(p, schema, opts))
-            .map_err(to_py)?;
+            .map_err(store_error)?;
         Ok(StoreWriterCore {
             inner: Mutex::new(writer),
             path,
@@ -118,17 +118,17 @@ impl StoreWriterCore {
         // Lock only once the GIL is released: a thread blocked on the mutex while holding the
         // GIL would deadlock with the holder trying to re-acquire the GIL.
         py.detach(|| self.lock()?.add_episode(task, instruction, &items))
-            .map_err(to_py)
+            .map_err(store_error)
     }
 
     /// Flushes the last shard, writes the table and the manifest; returns the store path.
     fn commit(&self, py: Python<'_>) -> PyResult<PathBuf> {
-        py.detach(|| self.lock()?.commit()).map_err(to_py)
+        py.detach(|| self.lock()?.commit()).map_err(store_error)
     }
 
     /// Removes what this writer wrote; a no-op after `commit`.
     fn abort(&self, py: Python<'_>) -> PyResult<()> {
-        py.detach(|| self.lock()?.abort()).map_err(to_py)
+        py.detach(|| self.lock()?.abort()).map_err(store_error)
     }
 
     #[getter]
@@ -138,12 +138,14 @@ impl StoreWriterCore {
 
     #[getter]
     fn num_episodes(&self, py: Python<'_>) -> PyResult<u64> {
-        py.detach(|| Ok(self.lock()?.num_episodes())).map_err(to_py)
+        py.detach(|| Ok(self.lock()?.num_episodes()))
+            .map_err(store_error)
     }
 
     #[getter]
     fn num_frames(&self, py: Python<'_>) -> PyResult<u64> {
-        py.detach(|| Ok(self.lock()?.num_frames())).map_err(to_py)
+        py.detach(|| Ok(self.lock()?.num_frames()))
+            .map_err(store_error)
     }
 }
 
@@ -180,6 +182,13 @@ fn borrow_mut<'py, T: numpy::Element>(
     })
 }
 
+impl StoreCore {
+    /// The store, for other classes of this binding that read it.
+    pub fn shared(&self) -> Arc<Store> {
+        Arc::clone(&self.inner)
+    }
+}
+
 #[pymethods]
 impl StoreCore {
     #[staticmethod]
@@ -198,7 +207,7 @@ impl StoreCore {
                     Store::open(&path, advice)
                 }
             })
-            .map_err(to_py)?;
+            .map_err(store_error)?;
         Ok(StoreCore {
             inner: Arc::new(store),
         })
@@ -213,13 +222,14 @@ impl StoreCore {
     /// Lazy stores: maps (and checks) shard `shard` now; True if it was not mapped yet.
     fn attach_shard(&self, py: Python<'_>, shard: usize) -> PyResult<bool> {
         let store = &*self.inner;
-        py.detach(|| store.attach_shard(shard)).map_err(to_py)
+        py.detach(|| store.attach_shard(shard)).map_err(store_error)
     }
 
     /// Lazy stores: unmaps shard `shard` (running gathers keep their map); True if mapped.
     fn release_shard(&self, py: Python<'_>, shard: usize) -> PyResult<bool> {
         let store = &*self.inner;
-        py.detach(|| store.release_shard(shard)).map_err(to_py)
+        py.detach(|| store.release_shard(shard))
+            .map_err(store_error)
     }
 
     /// Shard numbers mapped now (every shard for an eager store).
@@ -247,7 +257,7 @@ impl StoreCore {
     /// The text of `stats.json` (size and checksum checked), or None without statistics.
     fn stats_json(&self, py: Python<'_>) -> PyResult<Option<String>> {
         let store = &*self.inner;
-        py.detach(|| store.stats_text()).map_err(to_py)
+        py.detach(|| store.stats_text()).map_err(store_error)
     }
 
     #[getter]
@@ -304,7 +314,7 @@ impl StoreCore {
         let mut pads = Vec::with_capacity(requests.len());
         let mut features = Vec::with_capacity(requests.len());
         for (name, _, out, pad) in &requests {
-            features.push(self.inner.feature_index(name).map_err(to_py)?);
+            features.push(self.inner.feature_index(name).map_err(store_error)?);
             outs.push(borrow_mut(out, name)?);
             pads.push(match pad {
                 Some(p) => Some(borrow_mut(p, &format!("{name}_is_pad"))?),
@@ -367,7 +377,7 @@ impl StoreCore {
         };
         let store = &*self.inner;
         py.detach(move || store.gather(index, episode_index, &mut reqs, meta, threads))
-            .map_err(to_py)
+            .map_err(store_error)
     }
 
     /// Full verification of this store's directory (checksums included); returns problems.
@@ -383,7 +393,7 @@ impl StoreCore {
     fn row_bytes(&self, feature: &str) -> PyResult<u64> {
         Ok(self
             .inner
-            .row_bytes(self.inner.feature_index(feature).map_err(to_py)?))
+            .row_bytes(self.inner.feature_index(feature).map_err(store_error)?))
     }
 
     fn __repr__(&self) -> String {
@@ -410,7 +420,7 @@ fn verify_store(py: Python<'_>, path: PathBuf) -> Vec<String> {
 #[pyfunction]
 fn xxh3_file(py: Python<'_>, path: PathBuf) -> PyResult<(u64, u64)> {
     py.detach(|| tempsample_core::store::xxh3_file(&path))
-        .map_err(to_py)
+        .map_err(store_error)
 }
 
 /// Threads a gather uses by default (`TEMPSAMPLE_NUM_THREADS`, else the CPU count).
