@@ -191,6 +191,13 @@ class StoreCore:
 def verify_store(path: Any) -> List[str]: ...
 def default_gather_threads() -> int: ...
 def xxh3_file(path: Any) -> Tuple[int, int]: ...
+def resize_images(
+    images: npt.NDArray[np.uint8],
+    height: int,
+    width: int,
+    layout: str = "hwc",
+    threads: Optional[int] = None,
+) -> npt.NDArray[np.uint8]: ...
 
 @final
 class BatchCore:
@@ -204,6 +211,9 @@ class BatchCore:
         world_size: int,
         rank: int,
         features: Sequence[Tuple[str, Optional[Sequence[int]]]],
+        images: Sequence[str] = ...,
+        image_layout: str = "hwc",
+        image_size: Optional[Tuple[int, int]] = None,
     ) -> BatchCore: ...
     @property
     def layout(self) -> List[Tuple[str, str, List[int], int, int]]: ...

@@ -19,8 +19,9 @@ import hashlib
 import json
 import math
 import os
+import struct
 from pathlib import Path
-from typing import Any, Dict, Iterator, List, Mapping, Optional, Sequence, Union
+from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -40,6 +41,7 @@ __all__ = [
     "resolve_mixture",
     "save_state",
     "load_state",
+    "transform_seed",
 ]
 
 #: Version of the dicts returned by ``state_dict()``.
@@ -72,6 +74,29 @@ def resolve_mixture(mixture: MixtureLike, sizes: np.ndarray) -> TaskMixture:
         "mixture must be a TaskMixture, a Schedule, a temperature or a spec like 'cosine:1:5', "
         f"got {type(mixture).__name__}"
     )
+
+
+def transform_seed(seed: int, step: int, rank: int) -> int:
+    """The seed of the ``torch.Generator`` a dataset's ``transform`` gets for batch ``step`` of
+    rank ``rank``: a hash of the three (63 bits), the same on every machine and worker."""
+    key = struct.pack("<QQQ", int(seed) % 2**64, int(step) % 2**64, int(rank) % 2**64)
+    digest = hashlib.blake2b(key, digest_size=8, person=b"tempsample-xfm").digest()
+    return int.from_bytes(digest, "little") >> 1
+
+
+def _image_size(size: Any) -> Optional[tuple]:
+    if size is None:
+        return None
+    try:
+        h, w = size
+    except (TypeError, ValueError):
+        raise InvalidArgumentError(f"image_size must be (height, width), got {size!r}") from None
+    for v in (h, w):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+            raise InvalidArgumentError(
+                f"image_size must be two integers >= 1 (height, width), got {size!r}"
+            )
+    return (int(h), int(w))
 
 
 def _rank_and_world(rank: Optional[int], world_size: Optional[int]) -> tuple[int, int]:
@@ -172,6 +197,21 @@ class TemperatureSampledDataset(IterableDataset):
             download in the background the shards of this worker's next ``prefetch_batches``
             batches (default 4; ``0`` turns it off). Only timing changes: the batches, their
             order and ``state_dict`` are the same. Ignored for local stores.
+        image_layout: Image features (``"dtype": "image"``, stored ``[H, W, C]``) come out as
+            uint8 ``[B, C, H, W]`` (``[B, T, C, H, W]`` with deltas), torchvision's layout,
+            with the default ``"chw"``; ``"hwc"`` keeps the stored layout.
+        image_size: ``(h, w)`` to resize image features to after decoding, in the Rust core
+            (GIL released, on the gather threads): antialiased bilinear, the triangle filter
+            widened by the scale factor when shrinking, as Pillow's ``BILINEAR`` (equal to
+            Pillow where it filters the width first, else within 1 per pixel; torchvision's
+            ``antialias=True`` bilinear agrees within 1). ``None`` keeps the stored size.
+        transform: ``transform(batch, generator) -> batch``, called on every batch (a dict of
+            tensors, images decoded) where the batch is made: inside the DataLoader worker,
+            or in the main process with ``num_workers=0``. ``generator`` is a
+            ``torch.Generator`` seeded from (seed, step, rank), and torch's global RNG is
+            seeded the same way for the call (restored after it), so augmentations drawing
+            from either (e.g. torchvision ``transforms.v2``) repeat exactly: for any number of
+            workers and after a resume. Not part of the resume configuration.
 
     Each batch is a dict of tensors: the features (and windows), ``*_is_pad``, ``index``,
     ``episode_index``, ``frame_index``, ``task_index`` (int64 ``[B]``) and ``step`` (0-d).
@@ -194,6 +234,9 @@ class TemperatureSampledDataset(IterableDataset):
         gather_threads: Optional[int] = None,
         normalize: Any = None,
         prefetch_batches: Optional[int] = None,
+        image_layout: str = "chw",
+        image_size: Optional[Sequence[int]] = None,
+        transform: Optional[Callable[..., Mapping[str, torch.Tensor]]] = None,
     ) -> None:
         super().__init__()
         if prefetch_batches is not None and (
@@ -242,6 +285,15 @@ class TemperatureSampledDataset(IterableDataset):
             "global_batch_size": self.global_batch_size,
         }
         self._normalizer = normalizer_for_store(self.store, normalize, self.features)
+        if image_layout not in ("chw", "hwc"):
+            raise InvalidArgumentError(f"image_layout must be 'chw' or 'hwc', got {image_layout!r}")
+        self.image_layout = image_layout
+        self.image_size = _image_size(image_size)
+        if transform is not None and not callable(transform):
+            raise InvalidArgumentError(
+                f"transform must be a callable (batch, generator) -> batch, got {transform!r}"
+            )
+        self.transform = transform
         self._config["normalize"] = (
             None if self._normalizer is None else self._normalizer.describe()
         )
@@ -310,6 +362,8 @@ class TemperatureSampledDataset(IterableDataset):
             names = self.store._select(self.features)
             windows = self.store._windows(self.deltas, names, self.features is not None)
             requests = [(n, windows[n].tolist() if n in windows else None) for n in names]
+            specs = self.store.features
+            images = [n for n in names if specs[n].get("dtype") == "image"]
             self._core = BatchCore(
                 self.store._core,
                 self.sampler,
@@ -317,6 +371,9 @@ class TemperatureSampledDataset(IterableDataset):
                 self.world_size,
                 self.rank,
                 requests,
+                images,
+                self.image_layout,
+                self.image_size,
             )
             self._layout = [
                 (key, np.dtype(dtype), tuple(shape), off, n, _TORCH_DTYPES[dtype])
@@ -327,13 +384,14 @@ class TemperatureSampledDataset(IterableDataset):
     def _fill(self, step: int, raw: np.ndarray) -> None:
         """Samples and gathers batch ``step`` into the batch buffer ``raw``."""
         core, threads = self._batch_core(), self._threads()
-        if not self.store.is_remote:
+        remote = self.store._remote
+        if remote is None:
             core.fill(step, raw, threads)
             return
         core.fill(step, raw, threads, gather=False)
         key, dtype, shape, off, n, _ = next(s for s in self._layout if s[0] == "index")
         index = raw[off : off + n].view(dtype)
-        with self.store._remote.acquire(self.store._shards_of(index)):
+        with remote.acquire(self.store._shards_of(index)):
             core.gather_into(raw, threads)
 
     def _batch_tensors(self, step: int) -> Dict[str, torch.Tensor]:
@@ -366,6 +424,18 @@ class TemperatureSampledDataset(IterableDataset):
                 batch[key] = torch.from_numpy(value)
         return batch
 
+    def _transformed(self, batch: Dict[str, torch.Tensor], step: int) -> Dict[str, torch.Tensor]:
+        seed = transform_seed(self.seed, step, self.rank)
+        generator = torch.Generator().manual_seed(seed)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            out = self.transform(batch, generator)  # type: ignore[misc]
+        if not isinstance(out, Mapping):
+            raise InvalidArgumentError(
+                f"transform must return the batch (a dict of tensors), got {type(out).__name__}"
+            )
+        return dict(out)
+
     def __getstate__(self) -> Dict[str, Any]:
         # The core batch object holds raw store handles; a spawned worker builds its own.
         state = dict(self.__dict__)
@@ -390,6 +460,8 @@ class TemperatureSampledDataset(IterableDataset):
                 self.store.prefetch_shards(self._prefetch_shards(steps[queued]))
                 queued += 1
             batch = self._batch_tensors(step)
+            if self.transform is not None:
+                batch = self._transformed(batch, step)
             batch["step"] = torch.tensor(step, dtype=torch.int64)
             # Set before yielding: once the consumer holds batch `step`, it has step + 1.
             self._next_step = step + 1

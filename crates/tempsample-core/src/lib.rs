@@ -7,6 +7,7 @@
 //! - [`sampler`]: the global index stream over an episode table, with and without replacement.
 //! - [`simd`]: AVX-512 versions of the sampler's hot loops (chosen at run time, bit-identical).
 //! - [`partition`]: splitting global batches over ranks and DataLoader workers.
+//! - [`resize`]: antialiased bilinear image resizing (Pillow's BILINEAR), uint8, GIL-free.
 //! - [`store`]: the sharded safetensors trajectory store (writer, mmap reader, window gather).
 
 // The vector kernels' plumbing (simd.rs and the tables it reads) is compiled everywhere but only
@@ -22,6 +23,7 @@ pub mod mixture;
 pub mod parallel;
 pub mod partition;
 pub mod permutation;
+pub mod resize;
 pub mod rng;
 pub mod sampler;
 pub mod schedule;

@@ -7,19 +7,21 @@
 //! the dataset is built, the four index columns are sampled straight into their slots, and the
 //! features are gathered from them, all in one call without the GIL.
 
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 
 use numpy::npyffi::{self, npy_intp, PY_ARRAY_API};
 use numpy::{PyArray1, PyArrayDescr, PyArrayDescrMethods, PyArrayMethods, PyReadwriteArray1};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use tempsample_core::partition;
+use tempsample_core::resize::{hwc_to_chw, Layout, Resizer};
 use tempsample_core::sampler::SampleOut;
 use tempsample_core::store::{FeatureRequest, GatherMeta, Store, StoreError};
 use tempsample_core::SampleError;
 
 use crate::engine::IndexSampler;
 use crate::errors::{py_error, sample_error, IntoPy};
+use crate::resize::parse_layout;
 use crate::store::{store_error, StoreCore};
 
 /// Offsets of the outputs inside a batch buffer are multiples of this (a cache line).
@@ -44,6 +46,19 @@ struct Request {
     deltas: Option<Vec<i64>>,
     slot: usize,
     pad_slot: Option<usize>,
+    /// Images that come out resized or channels-first: decoded into scratch first.
+    image: Option<ImageOutput>,
+}
+
+/// How an image feature's `[H, W, C]` frames become the batch's images.
+struct ImageOutput {
+    /// `None`: the size does not change (only the layout).
+    resizer: Option<Resizer>,
+    layout: Layout,
+    /// The stored frame: H, W, C.
+    hwc: [usize; 3],
+    /// Bytes the decoded frames take in the scratch buffer.
+    scratch_bytes: usize,
 }
 
 /// Samples and gathers batch `step` of one rank into one buffer; see the module docs.
@@ -60,6 +75,10 @@ pub struct BatchCore {
     /// Slots of index, episode_index, frame_index, task_index.
     meta: [usize; 4],
     nbytes: usize,
+    /// Bytes of decoded frames that wait in scratch for their resize or transpose.
+    scratch_bytes: usize,
+    /// A scratch buffer kept between calls (a call that finds it taken makes its own).
+    scratch: Mutex<Vec<u8>>,
 }
 
 /// The owner of a fresh batch's memory; numpy keeps it as the base of every array of the
@@ -72,9 +91,12 @@ pub struct BatchBuffer {
 
 #[pymethods]
 impl BatchCore {
-    /// `features`: `(name, deltas or None)` per feature, in output order.
+    /// `features`: `(name, deltas or None)` per feature, in output order. `images`: the
+    /// features (uint8 `[H, W, C]` frames) that come out in `image_layout` (`"chw"` or
+    /// `"hwc"`) and, with `image_size=(h, w)`, resized (antialiased bilinear, as Pillow).
     #[new]
-    #[pyo3(signature = (store, sampler, batch_size, world_size, rank, features))]
+    #[pyo3(signature = (store, sampler, batch_size, world_size, rank, features, images = Vec::new(), image_layout = "hwc", image_size = None))]
+    #[allow(clippy::too_many_arguments)]
     fn new(
         store: &StoreCore,
         sampler: Py<IndexSampler>,
@@ -82,7 +104,11 @@ impl BatchCore {
         world_size: u64,
         rank: u64,
         features: Vec<(String, Option<Vec<i64>>)>,
+        images: Vec<String>,
+        image_layout: &str,
+        image_size: Option<(usize, usize)>,
     ) -> PyResult<Self> {
+        let layout = parse_layout(image_layout)?;
         let store = store.shared();
         let global_batch = (batch_size as u64)
             .checked_mul(world_size)
@@ -105,7 +131,13 @@ impl BatchCore {
             offset += nbytes;
             slots.len() - 1
         };
+        for name in &images {
+            if !features.iter().any(|(f, _)| f == name) {
+                return Err(arg_error(format!("image feature {name:?} is not loaded")));
+            }
+        }
         let mut requests = Vec::with_capacity(features.len());
+        let mut scratch_bytes = 0usize;
         for (name, deltas) in &features {
             let feature = store.feature_index(name).map_err(store_error)?;
             if let Some(d) = deltas {
@@ -118,13 +150,48 @@ impl BatchCore {
             if let Some(d) = deltas {
                 shape.push(d.len());
             }
-            shape.extend(spec.shape.iter().map(|&s| s as usize));
+            let frames: usize = shape.iter().product();
+            let stored: Vec<usize> = spec.shape.iter().map(|&s| s as usize).collect();
+            let mut image = None;
+            if images.contains(name) && (layout == Layout::Chw || image_size.is_some()) {
+                let &[h, w, c] = &stored[..] else {
+                    return Err(arg_error(format!(
+                        "feature {name:?} has frames of shape {stored:?}; images are [H, W, C]"
+                    )));
+                };
+                if spec.dtype.name() != "uint8" {
+                    return Err(arg_error(format!(
+                        "feature {name:?} holds {}; images are uint8",
+                        spec.dtype.name()
+                    )));
+                }
+                let (out_h, out_w) = image_size.unwrap_or((h, w));
+                let resizer = match (out_h, out_w) == (h, w) {
+                    true => None,
+                    false => Some(Resizer::new(h, w, c, out_h, out_w).py()?),
+                };
+                let bytes = frames * h * w * c;
+                image = Some(ImageOutput {
+                    resizer,
+                    layout,
+                    hwc: [h, w, c],
+                    scratch_bytes: bytes,
+                });
+                scratch_bytes += bytes;
+                match layout {
+                    Layout::Chw => shape.extend([c, out_h, out_w]),
+                    Layout::Hwc => shape.extend([out_h, out_w, c]),
+                }
+            } else {
+                shape.extend(stored);
+            }
             let slot = add(name.clone(), spec.dtype.name(), shape, spec.dtype.size());
             requests.push(Request {
                 feature,
                 deltas: deltas.clone(),
                 slot,
                 pad_slot: None,
+                image,
             });
         }
         for (r, (name, deltas)) in requests.iter_mut().zip(&features) {
@@ -145,6 +212,8 @@ impl BatchCore {
             slots,
             meta,
             nbytes,
+            scratch_bytes,
+            scratch: Mutex::new(Vec::new()),
         })
     }
 
@@ -280,17 +349,56 @@ impl BatchCore {
             .map_err(Failure::Sample)
     }
 
-    /// Gathers every feature for the ids in the index columns.
+    /// Gathers every feature for the ids in the index columns; images to be resized or
+    /// transposed are decoded into scratch first, then written into their slots.
     fn gather(&self, buf: &mut [u8], threads: Option<usize>) -> Result<(), Failure> {
+        let mut scratch = if self.scratch_bytes == 0 {
+            Vec::new()
+        } else {
+            let mut kept = self
+                .scratch
+                .lock()
+                .map(|mut s| std::mem::take(&mut *s))
+                .unwrap_or_default();
+            kept.resize(self.scratch_bytes, 0);
+            kept
+        };
+        let result = self.gather_with(buf, &mut scratch, threads);
+        if self.scratch_bytes != 0 {
+            if let Ok(mut kept) = self.scratch.lock() {
+                *kept = scratch;
+            }
+        }
+        result
+    }
+
+    fn gather_with(
+        &self,
+        buf: &mut [u8],
+        scratch: &mut [u8],
+        threads: Option<usize>,
+    ) -> Result<(), Failure> {
         let parts = self.split(buf);
         let mut parts: Vec<Option<&mut [u8]>> = parts.into_iter().map(Some).collect();
         let [index, episode, _, _] = self.meta.map(|m| {
             let bytes: &[u8] = parts[m].take().expect("meta slots are distinct");
             as_i64(bytes)
         });
+        // The output slots of the images decoded into scratch, in request order.
+        let mut image_slots: Vec<&mut [u8]> = Vec::new();
+        let mut rest = scratch;
         let mut reqs = Vec::with_capacity(self.requests.len());
         for r in &self.requests {
-            let out = parts[r.slot].take().expect("feature slots are distinct");
+            let slot = parts[r.slot].take().expect("feature slots are distinct");
+            let out = match &r.image {
+                Some(image) => {
+                    let (mine, tail) = std::mem::take(&mut rest).split_at_mut(image.scratch_bytes);
+                    rest = tail;
+                    image_slots.push(slot);
+                    mine
+                }
+                None => slot,
+            };
             let pad = match r.pad_slot {
                 Some(p) => {
                     let bytes = parts[p].take().expect("pad slots are distinct");
@@ -320,7 +428,18 @@ impl BatchCore {
                 GatherMeta::default(),
                 threads,
             )
-            .map_err(Failure::Store)
+            .map_err(Failure::Store)?;
+        let mut image_slots = image_slots.into_iter();
+        for (r, req) in self.requests.iter().zip(reqs) {
+            let Some(image) = &r.image else { continue };
+            let slot = image_slots.next().expect("one slot per image request");
+            let [h, w, c] = image.hwc;
+            match &image.resizer {
+                Some(resizer) => resizer.resize_batch(req.out, slot, image.layout, threads),
+                None => hwc_to_chw(req.out, slot, h, w, c, threads),
+            }
+        }
+        Ok(())
     }
 
     /// The buffer cut into one disjoint slice per slot.

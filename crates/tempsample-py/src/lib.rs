@@ -7,6 +7,7 @@ mod column_pool;
 mod convert;
 mod engine;
 mod errors;
+mod resize;
 mod store;
 
 #[pymodule(gil_used = false)]
@@ -19,5 +20,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     engine::register(m)?;
     store::register(m)?;
     batch::register(m)?;
+    m.add_function(wrap_pyfunction!(resize::resize_images, m)?)?;
     Ok(())
 }
