@@ -182,6 +182,11 @@ def test_non_finite_values_give_null(tmp_path):
     store = Store.open(tmp_path / "s")
     raw = json.loads((tmp_path / "s" / "stats.json").read_text())
     assert raw["features"]["x"]["mean"] == [None, None]
+    # The format says null for every statistic of an element that held NaN / inf: a std of 0
+    # would pass as a valid (constant) element and normalise it to 0.
+    assert raw["features"]["x"]["std"] == [None, None]
+    assert raw["tasks"]["a"]["x"]["std"] == [None, None]
+    assert compute_stats(store)["features"]["x"]["std"] == [None, None]
     assert raw["features"]["x"]["min"] == [1.0, None]  # element 0 saw inf, never NaN
     assert store.stats["features"]["x"]["max"] == [None, None]
     with pytest.raises(InvalidArgumentError, match="not finite"):

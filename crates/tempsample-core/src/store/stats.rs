@@ -250,10 +250,21 @@ impl Moments {
         self.count += other.count;
     }
 
-    /// Population standard deviation (ddof 0, as numpy's default and LeRobot's stats).
+    /// Population standard deviation (ddof 0, as numpy's default and LeRobot's stats). An
+    /// element that held NaN or inf has a NaN M2 and keeps it (written as `null`):
+    /// `f64::max(NaN, 0.0)` would turn it into a std of 0.
     pub fn std(&self) -> Vec<f64> {
         let n = self.count.max(1) as f64;
-        self.m2.iter().map(|&m2| (m2.max(0.0) / n).sqrt()).collect()
+        self.m2
+            .iter()
+            .map(|&m2| {
+                if m2.is_nan() {
+                    f64::NAN
+                } else {
+                    (m2.max(0.0) / n).sqrt()
+                }
+            })
+            .collect()
     }
 
     /// `{"count", "mean", "std", "min", "max"}` with nested lists in the feature's shape.
@@ -546,6 +557,13 @@ mod tests {
         assert!(f16_to_f64(0x7e00).is_nan());
         let m = Moments::of_rows(DType::I16, &[0xff, 0xff, 0x02, 0x00], 2, 1);
         assert_eq!((m.mean[0], m.min[0], m.max[0]), (0.5, -1.0, 2.0));
+        // NaN and inf leave a NaN std (null in stats.json), never 0.
+        let v: Vec<u8> = [1.0, f64::NAN, f64::INFINITY, 2.0]
+            .iter()
+            .flat_map(|x| x.to_le_bytes())
+            .collect();
+        let m = Moments::of_rows(DType::F64, &v, 2, 2);
+        assert!(m.std().iter().all(|s| s.is_nan()), "{:?}", m.std());
         let m = Moments::of_rows(DType::Bool, &[1, 0, 1, 1], 4, 1);
         assert_eq!(m.mean[0], 0.75);
         // The integer path agrees with the float path.
