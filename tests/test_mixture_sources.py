@@ -316,3 +316,61 @@ def test_overwrite_replaces_sidecars(tmp_path):
     assert store.task_names == ["b/u", "b/v"]
     assert combine.read_sources(store)["datasets"] == ["b"]
     assert store.verify() == []
+
+
+# -- what the command line and the report tell a user ------------------------------------------
+
+
+def test_cli_errors_name_flags_not_python_keywords(tmp_path, capsys):
+    from test_ingest_lerobot import EPISODES, make_lerobot
+
+    make_lerobot(tmp_path / "koch", "v3.0", EPISODES[:2])
+    args = ["ingest", "lerobot", str(tmp_path / "koch"), "--out", str(tmp_path / "o")]
+    assert cli_main(args + ["--no-progress", "--no-fsync"]) == 0
+    capsys.readouterr()
+    assert cli_main(args + ["--no-progress", "--no-fsync"]) == 1
+    err = capsys.readouterr().err
+    assert "--overwrite" in err and "overwrite=True" not in err, err
+
+
+def test_cli_wording_of_python_keywords():
+    import argparse
+
+    from tempsample_rs.cli import cli_wording
+
+    args = argparse.Namespace(allow_nan=False, overwrite=False, features=None)
+    msg = "value nan at frame 3, element 0 is not finite; pass allow_nan=True to store it"
+    assert cli_wording(msg, args).endswith("pass --allow-nan to store it")
+    hint = "pass features='common' or a list"
+    assert cli_wording(hint, args) == "pass --features common or a list"
+    # A keyword this command has no flag for is not passed off as a flag.
+    no_flag = cli_wording(msg, argparse.Namespace(overwrite=False))
+    assert "allow_nan=True (Python API; this command has no --allow-nan)" in no_flag
+    assert cli_wording("task name='x' is odd", args) == "task name='x' is odd"
+
+
+def test_report_says_why_features_were_dropped(tmp_path):
+    a = ArrayReader("a", [("t", 3)], {"state": STATE, "action": {"dtype": "float32", "shape": [2]}})
+    b = ArrayReader("b", [("t", 2)], {"state": STATE, "action": {"dtype": "float32", "shape": [2]}})
+    report = combine.ingest_sources(
+        [a, b], tmp_path / "s", features=["state"], progress=False, fsync=False
+    )
+    # `action` is common to both; the user deselected it.
+    assert "dropped action: not selected (--features)" in report.summary()
+    assert "not common" not in report.summary()
+    c = ArrayReader("c", [("t", 2)], {"state": STATE, "action": {"dtype": "int64", "shape": [2]}})
+    d = ArrayReader("d", [("t", 2)], {"state": STATE})
+    report = combine.ingest_sources([a, c, d], tmp_path / "u", progress=False, fsync=False)
+    assert report.sources[0]["dropped_why"] == {"action": "not common to all sources (d lack it)"}
+
+
+def test_no_namespace_counts_shared_tasks_for_every_source(tmp_path, capsys):
+    a = ArrayReader("a", [("pick", 3), ("place", 2)])
+    b = ArrayReader("b", [("pick", 2), ("push", 2)])
+    report = combine.ingest_sources(
+        [a, b], tmp_path / "s", namespace=False, progress=False, fsync=False
+    )
+    store = ts.Store.open(tmp_path / "s")
+    assert store.task_names == ["pick", "place", "push"]
+    assert [s["tasks"] for s in report.sources] == [[0, 1], [0, 2]]
+    assert "b (arrays, /mem/b): 2 episodes, 4 frames, 2 tasks" in report.summary()

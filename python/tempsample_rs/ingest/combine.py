@@ -157,8 +157,9 @@ class IngestReport:
             )
             for feat, why in s["skipped_features"].items():
                 lines.append(f"    skipped {feat}: {why}")
+            why = s.get("dropped_why", {})
             for feat in s["dropped_features"]:
-                lines.append(f"    dropped {feat}: not common to all sources")
+                lines.append(f"    dropped {feat}: {why.get(feat, 'not common to all sources')}")
         return "\n".join(lines)
 
 
@@ -219,6 +220,24 @@ def _resolve_features(
         assert spec is not None
         out[name] = dict(spec)
     return out
+
+
+def _dropped_reason(
+    name: str,
+    reader: SourceReader,
+    readers: Sequence[SourceReader],
+    features: Union[None, str, Sequence[str]],
+) -> str:
+    """Why feature ``name`` of ``reader`` is not in the store (for the report)."""
+    if features is not None and not (isinstance(features, str) and features in ("all", "common")):
+        return "not selected (--features)"
+    others = [r for r in readers if r is not reader]
+    lacking = [r.name for r in others if name not in r.features]
+    if lacking:
+        return f"not common to all sources ({', '.join(lacking)} lack it)"
+    mine = _spec_key(reader.features[name])
+    differ = [r.name for r in others if _spec_key(r.features[name]) != mine]
+    return f"not common to all sources (dtype or shape differs in {', '.join(differ)})"
 
 
 def _describe(features: Mapping[str, Mapping[str, Any]]) -> str:
@@ -291,6 +310,7 @@ def ingest_sources(
     source_rows: List[Dict[str, Any]] = []
     episode_sources: List[Tuple[int, int]] = []
     task_source: Dict[str, int] = {}
+    source_tasks: List[set] = [set() for _ in readers]
     instructions: Dict[str, str] = {}
     with StoreWriter(
         out,
@@ -304,6 +324,7 @@ def ingest_sources(
             for feat, why in reader.skipped.items():
                 log(f"{reader.name}: skipping feature {feat!r}: {why}")
             dropped = [f for f in reader.features if f not in schema]
+            dropped_why = {f: _dropped_reason(f, reader, readers, features) for f in dropped}
             first_episode = writer.num_episodes
             first_frame = writer.num_frames
             tasks: List[int] = []
@@ -314,6 +335,9 @@ def ingest_sources(
                     owner = task_source.setdefault(task, si)
                     if owner != si and namespace:  # pragma: no cover - names are distinct
                         raise IngestError(f"task {task!r} appears in two sources")
+                    # Without namespaces sources may share a task string: the task counts
+                    # for each of them (sources.json's task_dataset keeps the first owner).
+                    source_tasks[si].add(task)
                     data = {k: ep.data[k] for k in schema}
                     # The store keeps one instruction per task: the first one given.
                     instruction = ep.instruction
@@ -340,6 +364,7 @@ def ingest_sources(
                     "tasks": tasks,
                     "skipped_features": dict(reader.skipped),
                     "dropped_features": dropped,
+                    "dropped_why": dropped_why,
                     "metadata": dict(reader.metadata),
                 }
             )
@@ -351,8 +376,8 @@ def ingest_sources(
     task_dataset = [0] * store.num_tasks
     for task, si in task_source.items():
         task_dataset[task_index[task]] = si
-    for i, si in enumerate(task_dataset):
-        source_rows[si]["tasks"].append(i)
+    for si, row in enumerate(source_rows):
+        row["tasks"] = sorted(task_index[t] for t in source_tasks[si])
     sidecar = {
         "format": _SIDECAR_FORMAT,
         "version": _SIDECAR_VERSION,

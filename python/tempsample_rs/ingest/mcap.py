@@ -822,5 +822,7 @@ def _run(args: argparse.Namespace) -> int:
         overwrite=args.overwrite,
         progress=not args.quiet,
     )
-    print(summary.format())
+    from tempsample_rs.cli import cli_wording
+
+    print(cli_wording(summary.format(), args))  # skip reasons name Python keywords
     return 0
