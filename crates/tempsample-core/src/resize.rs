@@ -225,7 +225,7 @@ impl Resizer {
     /// the engine's pool (`None`: the default; small batches stay on the calling thread).
     pub fn resize_batch(&self, src: &[u8], dst: &mut [u8], layout: Layout, threads: Option<usize>) {
         let (isz, osz) = (self.input_bytes(), self.output_bytes());
-        assert_eq!(src.len() % isz, 0, "whole source images");
+        assert!(src.len().is_multiple_of(isz), "whole source images");
         let n = src.len() / isz;
         assert_eq!(dst.len(), n * osz, "one output per source image");
         let threads = threads.unwrap_or_else(parallel::default_threads).max(1);
@@ -266,7 +266,7 @@ pub fn hwc_to_chw(
 ) {
     let size = h * w * c;
     assert!(
-        size > 0 && src.len() % size == 0 && dst.len() == src.len(),
+        size > 0 && src.len().is_multiple_of(size) && dst.len() == src.len(),
         "whole images"
     );
     let one = |s: &[u8], d: &mut [u8]| {
