@@ -103,7 +103,11 @@ def test_steps_to_accuracy_and_intervals():
     out = parity.steps_to_accuracy(r, 0.95)
     assert out[0] == 10 and np.isnan(out[1])
     mean, half, n = parity.mean_ci([1.0, 2.0, 3.0, np.nan])
-    assert (mean, n) == (2.0, 3) and half == pytest.approx(4.303 / np.sqrt(3))
+    assert (mean, n) == (2.0, 3) and half == pytest.approx(4.303 / np.sqrt(3), rel=1e-3)
+    # 31 values: df = 30, t = 2.042 (not the normal quantile 1.96).
+    values = np.arange(31.0)
+    _, half, _ = parity.mean_ci(values)
+    assert half == pytest.approx(2.0423 * values.std(ddof=1) / np.sqrt(31), rel=1e-4)
 
 
 def test_unknown_sampler_is_an_error():

@@ -11,7 +11,6 @@ import struct
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import numpy as np
@@ -499,23 +498,16 @@ def _child_sum(args) -> int:
     return int(store.gather(idx, threads=2)["x"].sum())
 
 
-def test_open_many_shards_fast(tmp_path):
+def test_open_many_shards(tmp_path):
+    # Correctness only: how long opening takes is measured by benchmarks, never by tests.
     path = tmp_path / "many"
     n = 10_000
     with StoreWriter(path, {"x": {"dtype": "int64", "shape": []}}, shard_bytes=1, fsync=False) as w:
         for e in range(n):
             w.add_episode("t", {"x": np.array([e])})
-    # Other jobs share this machine's 2 cores: judge CPU time, and the best of 3 wall times.
-    walls, cpus = [], []
-    for _ in range(3):
-        c0, t0 = time.process_time(), time.perf_counter()
-        s = Store.open(path)
-        walls.append(time.perf_counter() - t0)
-        cpus.append(time.process_time() - c0)
+    s = Store.open(path)
     assert len(s.manifest["shards"]) == n
     assert s.gather([0, 5000, n - 1])["x"].tolist() == [0, 5000, n - 1]
-    assert min(cpus) < 0.5, f"opening {n} shards used {min(cpus):.2f} s of CPU"
-    assert min(walls) < 1.0, f"opening {n} shards took {min(walls):.2f} s"
     del s
     shutil.rmtree(path)  # 10k files: don't leave them for pytest's basetemp rotation
 
@@ -528,7 +520,13 @@ def test_error_classes_importable():
 
 
 def test_gather_releases_the_gil(tmp_path):
-    """While one thread is inside a long gather, another keeps running Python code."""
+    """While one thread is inside a gather, another runs Python code.
+
+    No timing: with an endless switch interval a thread gives the GIL up only by blocking or by
+    releasing it. The main thread waits for the worker to start, so it can only run again before
+    the worker's gather ends if the gather released the GIL.
+    """
+    import sys
     import threading
 
     spec = {"x": {"dtype": "uint8", "shape": [2048]}}
@@ -538,29 +536,25 @@ def test_gather_releases_the_gil(tmp_path):
     s = Store.open(tmp_path / "s")
     idx = np.random.default_rng(0).integers(0, s.num_frames, 8000)
     deltas = {"x": range(8)}
-    out = s.gather(idx, deltas=deltas, threads=1)  # also faults the pages in
+    out = s.gather(idx, deltas=deltas, threads=1)
+    started, finished = threading.Event(), threading.Event()
 
-    def one_gather() -> float:
-        t0 = time.perf_counter()
+    def one_gather() -> None:
+        started.set()
         s.gather(idx, deltas=deltas, out=out, threads=1)
-        return time.perf_counter() - t0
+        finished.set()
 
-    for _attempt in range(3):
-        duration = min(one_gather() for _ in range(2))
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e6)
+    try:
         worker = threading.Thread(target=one_gather)
-        gaps, last = [], time.perf_counter()
         worker.start()
-        while worker.is_alive():
-            now = time.perf_counter()
-            gaps.append(now - last)
-            last = now
-        worker.join()
-        # Holding the GIL would stall this loop for the whole gather.
-        if len(gaps) > 10 and max(gaps) < 0.5 * duration:
-            return
-    pytest.fail(
-        f"main thread stalled {max(gaps) * 1e3:.1f} ms during a {duration * 1e3:.1f} ms gather"
-    )
+        started.wait()
+        ran_during_gather = not finished.is_set()
+    finally:
+        sys.setswitchinterval(interval)
+    worker.join()
+    assert ran_during_gather, "the main thread ran only after the gather ended: it held the GIL"
 
 
 def test_overwrite_refuses_foreign_files_without_breaking_the_store(tmp_path):

@@ -231,7 +231,7 @@ def test_kill_minus_9_then_resume_matches_uninterrupted(small_store, tmp_path):
     while time.time() < deadline and (not log.exists() or len(read_log(log)) < 10):
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    proc.communicate()  # reaps the child and closes its output pipe
     assert proc.returncode == -signal.SIGKILL
     done = load_state(ckpt)["step"]
     assert 3 <= done < STEPS

@@ -26,6 +26,7 @@ __all__ = [
     "GatherIndexError",
     "ResumeStateError",
     "IngestError",
+    "MissingExtraError",
 ]
 
 
@@ -109,3 +110,7 @@ class ResumeStateError(TempsampleError, ValueError):
 
 class IngestError(TempsampleError):
     """An input file (MCAP, LeRobot, RLDS) that cannot be converted."""
+
+
+class MissingExtraError(TempsampleError, ImportError):
+    """An optional dependency is not installed; the message names the extra that installs it."""

@@ -28,7 +28,6 @@ import hashlib
 import http.client
 import json
 import os
-import socket
 import threading
 import time
 import urllib.error
@@ -594,7 +593,7 @@ class RemoteCache:
                 with contextlib.suppress(FileNotFoundError):
                     os.unlink(dest)
                 raise RemoteStoreError(f"{self.url}: {name}: {exc}") from None
-            except (OSError, http.client.HTTPException, socket.timeout) as exc:
+            except (TimeoutError, OSError, http.client.HTTPException) as exc:
                 problem = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
             if problem is None:
                 return

@@ -8,6 +8,7 @@ import numpy as np
 
 from tempsample_rs._core import TaskMixture
 from tempsample_rs.errors import InvalidArgumentError
+from tempsample_rs.extras import require
 from tempsample_rs.planning import format_plan, plan
 
 
@@ -108,8 +109,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def write_plot(path: str, sizes, names, mixture, total: int) -> None:
-    import matplotlib
-
+    matplotlib = require("matplotlib", "plotting")
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 

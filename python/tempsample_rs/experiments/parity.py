@@ -29,6 +29,7 @@ import math
 import os
 import time
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
@@ -36,6 +37,7 @@ import numpy as np
 import tempsample_rs as ts
 from tempsample_rs.errors import InvalidArgumentError
 from tempsample_rs.experiments import remix as remix_lib
+from tempsample_rs.extras import require
 
 __all__ = [
     "ParityConfig",
@@ -650,16 +652,10 @@ def _load_or_train_reference(
 # --------------------------------------------------------------------------------------------
 # Summaries, plots and the results page.
 
-# Two-sided 95% Student-t quantiles by degrees of freedom (no scipy dependency).
-_T975 = {
-    1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262,
-    10: 2.228, 12: 2.179, 15: 2.131, 20: 2.086, 30: 2.042,
-}  # fmt: skip
-
-
 def _t975(df: int) -> float:
-    # The largest tabulated df <= df is conservative (quantiles fall as df grows).
-    return _T975[max(k for k in _T975 if k <= df)] if df < 30 else 1.96
+    """The two-sided 95% Student-t quantile for ``df`` degrees of freedom."""
+    stats = require("scipy.stats", "confidence intervals")
+    return float(stats.t.ppf(0.975, df))
 
 
 def mean_ci(values: Sequence[float]) -> Tuple[float, float, int]:
@@ -839,8 +835,7 @@ def summary_lines(results: Dict[str, List[RunResult]], threshold: float) -> str:
 
 def plot_curves(results: Dict[str, List[RunResult]], path: str, metric: str, title: str) -> None:
     """Per-task curves of ``metric`` (``test_acc`` or ``test_loss``): seed mean, 95% CI band."""
-    import matplotlib
-
+    matplotlib = require("matplotlib", "plotting")
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -882,8 +877,7 @@ def plot_curves(results: Dict[str, List[RunResult]], path: str, metric: str, tit
 
 def plot_remix_alpha(runs: List[RunResult], path: str) -> None:
     """ReMix weights over the DRO proxy run (mean over seeds), one line per task."""
-    import matplotlib
-
+    matplotlib = require("matplotlib", "plotting")
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -917,7 +911,7 @@ def update_page(path: str, section: str, body: str) -> None:
     """Replace section ``section`` of the markdown page at ``path`` (create the page if needed)."""
     begin, end = _BEGIN.format(name=section), _END.format(name=section)
     block = f"{begin}\n{body.rstrip()}\n{end}\n"
-    text = open(path).read() if os.path.exists(path) else _TITLE
+    text = Path(path).read_text() if os.path.exists(path) else _TITLE
     if begin in text and end in text:
         head, rest = text.split(begin, 1)
         _, tail = rest.split(end, 1)

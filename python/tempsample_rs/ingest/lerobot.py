@@ -39,6 +39,7 @@ from typing import Any, Dict, Iterator, List, Optional, Tuple
 import numpy as np
 
 from tempsample_rs.errors import IngestError
+from tempsample_rs.extras import require
 from tempsample_rs.ingest.combine import SourceEpisode, add_common_arguments, run_cli
 from tempsample_rs.store import DTYPES
 
@@ -52,12 +53,9 @@ _V3_DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 
 
 def _pa() -> Any:
-    try:
-        import pyarrow as pa
-        import pyarrow.compute  # noqa: F401
-        import pyarrow.parquet  # noqa: F401
-    except ImportError:  # pragma: no cover - depends on the environment
-        raise IngestError("reading LeRobot datasets needs pyarrow: pip install pyarrow") from None
+    pa = require("pyarrow", "reading LeRobot datasets")
+    require("pyarrow.compute", "reading LeRobot datasets")
+    require("pyarrow.parquet", "reading LeRobot datasets")
     return pa
 
 

@@ -82,6 +82,7 @@ from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Seque
 import numpy as np
 
 from tempsample_rs.errors import IngestError, SchemaError
+from tempsample_rs.extras import require
 from tempsample_rs.store import DTYPES
 
 __all__ = [
@@ -348,7 +349,7 @@ def load_mapping(config: Union[None, str, PathLike, Mapping[str, Any]] = None) -
 
 
 def _decoder_factories() -> List[Any]:
-    from mcap.decoder import DecoderFactory
+    DecoderFactory = require("mcap.decoder", "reading MCAP logs").DecoderFactory
 
     class _JsonDecoderFactory(DecoderFactory):
         def decoder_for(self, message_encoding: str, schema: Any) -> Optional[Callable]:
@@ -427,7 +428,7 @@ def _meta_value(ref: Any, metadata: Dict[str, Dict[str, str]]) -> Optional[str]:
 
 def _read_raw(path: str, topics: Sequence[str]) -> Tuple[Dict[str, Dict[str, str]], Dict, Dict]:
     """Metadata records, per-topic decoded messages with times, and the file's channels."""
-    from mcap.reader import make_reader
+    make_reader = require("mcap.reader", "reading MCAP logs").make_reader
 
     from tempsample_rs.ingest.mcap_limits import check_mcap_record_sizes
 

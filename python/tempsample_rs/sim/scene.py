@@ -13,6 +13,7 @@ import copy
 import functools
 import importlib.util
 import os
+import pathlib
 import xml.etree.ElementTree as ET
 
 import mujoco
@@ -252,7 +253,7 @@ def _scene_files() -> tuple[str, dict[str, bytes]]:
     files = {
         "franka_assets.xml": _robot_assets(assets).encode(),
         "franka_chain.xml": _robot_chain(assets).encode(),
-        "franka_actuator.xml": open(os.path.join(assets, "actuator.xml"), "rb").read(),
+        "franka_actuator.xml": pathlib.Path(assets, "actuator.xml").read_bytes(),
     }
     return _SCENE.format(timestep=TIMESTEP), files
 
