@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-import subprocess
 import re
+import subprocess
 import sys
 import tomllib
 from pathlib import Path
@@ -16,14 +16,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_every_mapped_extra_exists_and_lists_its_package():
-    extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"][
-        "optional-dependencies"
-    ]
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    extras = project["optional-dependencies"]
     for module, extra in EXTRA_OF.items():
         assert extra in extras, f"{module} maps to missing extra {extra!r}"
-        names = [
-            req.split(">")[0].split("=")[0].split("<")[0].replace("-", "_") for req in extras[extra]
-        ]
+        names = [re.split("[<>=]", req)[0].replace("-", "_") for req in extras[extra]]
         assert any(module.split("_")[0] in name for name in names), (module, extra, names)
 
 

@@ -652,6 +652,7 @@ def _load_or_train_reference(
 # --------------------------------------------------------------------------------------------
 # Summaries, plots and the results page.
 
+
 def _t975(df: int) -> float:
     """The two-sided 95% Student-t quantile for ``df`` degrees of freedom."""
     stats = require("scipy.stats", "confidence intervals")
