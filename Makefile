@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.deps-installed
 
-.PHONY: setup build demo test test-rust test-python lint bench clean
+.PHONY: setup build demo test test-fast test-rust test-python lint bench clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -30,6 +30,11 @@ demo: setup
 
 test-rust:
 	cargo test --workspace --release
+	@if grep -qw avx512f /proc/cpuinfo && grep -qw avx512dq /proc/cpuinfo; then \
+		cargo test --release -p tempsample-core --test sampler -- --ignored vector_kernels_match_scalar; \
+	else \
+		echo "SKIPPED vector_kernels_match_scalar: this CPU has no AVX-512 F/DQ, so there is no vector path to compare"; \
+	fi
 
 test-python: setup
 	$(BIN)/python -m pytest -q
@@ -42,6 +47,11 @@ lint: setup
 	$(BIN)/python -m mypy.stubtest tempsample_rs._core --allowlist .stubtest-allowlist
 
 test: setup test-rust test-python lint
+
+# The core crate's tests and every Python test that needs neither MuJoCo nor an experiment run.
+test-fast: setup
+	cargo test -p tempsample-core --release
+	$(BIN)/python -m pytest -q -m "not sim"
 
 bench: setup
 	$(BIN)/python benchmarks/bench_sampler.py

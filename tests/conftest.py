@@ -2,9 +2,28 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import tempsample_rs as ts
+
+# Modules that drive the MuJoCo harness or the experiments (the `sim` extra); `make test-fast`
+# deselects them with `-m "not sim"`.
+SIM_MODULES = {
+    "test_sim.py",
+    "test_sim_record.py",
+    "test_panda_experiment.py",
+    "test_panda_remix.py",
+    "test_parity.py",
+    "test_examples.py",
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if Path(str(item.fspath)).name in SIM_MODULES:
+            item.add_marker(pytest.mark.sim)
 
 FEATURES = {
     "observation.state": {"dtype": "float32", "shape": [3]},

@@ -411,6 +411,11 @@ def test_core_import_pulls_in_no_heavy_framework():
 def test_vector_kernels_give_the_scalar_stream(tmp_path):
     """TEMPSAMPLE_SIMD=0 turns the AVX-512 kernels off (VECTOR_KERNELS says which is in use);
     both give the same stream, with and without replacement, over a schedule."""
+    if not ts.VECTOR_KERNELS:
+        pytest.skip(
+            "the AVX-512 F/DQ kernels are not in use here (the CPU lacks them, or"
+            " TEMPSAMPLE_SIMD=0): there is no vector path to compare with the scalar one"
+        )
     import os
     import subprocess
     import sys

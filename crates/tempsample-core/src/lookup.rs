@@ -79,7 +79,7 @@ const INDEX: usize = 3;
 /// buffers for stores waiting on such reads: without the prefetches, writing the four columns
 /// was ~40% of a draw at 10^5 episodes, and drawing into columns that stay in L2 took
 /// 10.3 -> 6.2 ns. `prefetchw` fetches the lines in the exclusive state ahead of time
-/// (BENCHMARKS.md, session 6; 128-512 rows measured alike).
+/// (BENCHMARKS.md, sampler; 128-512 rows measured alike).
 const PREFETCH_ROWS: usize = 256;
 
 impl Block {

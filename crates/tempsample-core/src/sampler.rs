@@ -447,7 +447,7 @@ impl IndexSampler {
         }
         // The vector resolve was once limited to small tables: without replacement it measured
         // up to 30% slower from 3 * 10^5 episodes. Since the output lines are prefetched it is
-        // ~20% faster at every size measured (10^5 to 10^6; BENCHMARKS.md, session 6).
+        // ~20% faster at every size measured (10^5 to 10^6 episodes, draw_loop A/B).
         let end_cursors: Mutex<Vec<u64>> = Mutex::new(base.clone());
         let task_frames = self.table.task_frames();
         for_each_chunk(&chunks, |c, range| {

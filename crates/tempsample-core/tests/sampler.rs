@@ -313,11 +313,18 @@ fn frameless_task_cursors() {
 /// hundreds, weights with zeros, tasks of more than 2^40 frames (the high words of the 64x64
 /// products), schedule segments that end inside blocks, calls that start and end mid-block, and
 /// calls long enough to run on several threads.
+///
+/// Ignored by default because the test harness cannot skip at run time: on a CPU without AVX-512
+/// it would compare the scalar path with itself and pass. `make test-rust` runs it with
+/// `--ignored` where /proc/cpuinfo lists avx512f and avx512dq, and prints that it was skipped,
+/// with the reason, everywhere else.
 #[test]
+#[ignore = "needs AVX-512 F/DQ: `make test-rust` runs it where the CPU has them"]
 fn vector_kernels_match_scalar() {
-    if !tempsample_core::simd::available() {
-        eprintln!("no AVX-512 F/DQ here (or TEMPSAMPLE_SIMD=0): only the scalar path runs");
-    }
+    assert!(
+        tempsample_core::simd::available(),
+        "no AVX-512 F/DQ here (or TEMPSAMPLE_SIMD=0): nothing to compare with the scalar path"
+    );
     let sched = Schedule::new(ScheduleKind::Cosine, 1.0, 5.0).unwrap();
     let many_lengths: Vec<i64> = (0..3000).map(|e| 1 + (e * 7919) % 997).collect();
     let many_tasks: Vec<i64> = (0..3000).map(|e| (e * 31) % 300).collect();

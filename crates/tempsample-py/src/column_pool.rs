@@ -3,7 +3,7 @@
 //! A fresh column of megabytes is new memory: glibc hands such blocks back to the kernel when
 //! they are freed (they are mmapped, or trimmed off the heap top), so the next call of the same
 //! size page-faults every page in again and the kernel zeroes each one first. At 10^6 rows
-//! that doubled the cost of a draw with replacement (BENCHMARKS.md, session 6). So columns of
+//! that doubled the cost of a draw with replacement (measured with bench_engine_ab.py). So columns of
 //! at least `MIN_POOLED_BYTES` are owned by a [`PooledColumn`] that numpy keeps as the array's
 //! base; when the last array or view of it dies, its buffer goes to a small pool, and the next
 //! fresh result of a similar size takes it from there, already mapped. The pool holds at most

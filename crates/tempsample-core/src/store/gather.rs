@@ -384,7 +384,7 @@ impl Store {
                 // Consecutive ids mostly share a shard: look its tensor up only on a change.
                 let (row, mut shard, mut data) = (p.row, u32::MAX, &[][..]);
                 // No prefetches here: they measured no faster for single rows, whose copies
-                // already keep the fill buffers busy (BENCHMARKS.md, store gather, session 6).
+                // already keep the fill buffers busy (BENCHMARKS.md, store gather).
                 for (l, dst) in locs.iter().zip(p.out.chunks_exact_mut(row)) {
                     if l.shard != shard {
                         shard = l.shard;
@@ -491,7 +491,7 @@ impl Store {
 
 /// Ids ahead of the one being copied whose window rows are prefetched. Random windows of a
 /// store larger than the caches each miss; fetching several at once overlaps the misses
-/// (BENCHMARKS.md, store gather, session 6).
+/// (BENCHMARKS.md, store gather).
 const PREFETCH_IDS: usize = 4;
 /// Lines fetched per id at most: longer rows are read sequentially, which the hardware
 /// prefetcher already follows.
