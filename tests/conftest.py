@@ -25,6 +25,7 @@ def pytest_collection_modifyitems(config, items):
         if Path(str(item.fspath)).name in SIM_MODULES:
             item.add_marker(pytest.mark.sim)
 
+
 FEATURES = {
     "observation.state": {"dtype": "float32", "shape": [3]},
     "action": {"dtype": "float32", "shape": [2]},

@@ -497,14 +497,16 @@ def test_example_roundtrip(tmp_path_factory, feats, packed):
 @given(st.binary(min_size=0, max_size=3000))
 def test_crc32c_matches_reference(data):
     assert tfrecord.crc32c(data) == crc32c_ref(data)
-    assert tfrecord._crc32c_numpy(data) == crc32c_ref(data)
 
 
 def test_crc32c_known_values():
     assert tfrecord.crc32c(b"123456789") == 0xE3069283
     assert tfrecord.crc32c(b"") == 0
-    big = bytes(range(256)) * 259  # multi-lane path with an odd lane count
-    assert tfrecord._crc32c_numpy(big) == tfrecord._crc_update_py(0xFFFFFFFF, big) ^ 0xFFFFFFFF
+    big = bytes(range(256)) * 259  # long enough to be checksummed with the GIL released
+    assert tfrecord.crc32c(big) == crc32c_ref(big)
+    assert tfrecord.crc32c(memoryview(big)[3:]) == crc32c_ref(big[3:])
+    with pytest.raises(ts.InvalidArgumentError):
+        tfrecord.crc32c(memoryview(big)[::2])  # not contiguous
 
 
 @pytest.mark.parametrize("encoding", ["bytes", "zlib"])

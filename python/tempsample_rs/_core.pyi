@@ -14,6 +14,9 @@ VECTOR_KERNELS: bool
 
 _ArrayLike = Union[npt.ArrayLike, Sequence[float], Sequence[int]]
 
+def crc32c(data: Any) -> int:
+    """CRC32C (Castagnoli) of a C-contiguous bytes-like object."""
+
 @final
 class Schedule:
     @staticmethod

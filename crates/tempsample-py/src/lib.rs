@@ -2,6 +2,7 @@
 
 use pyo3::prelude::*;
 
+mod checksum;
 mod column_pool;
 mod convert;
 mod engine;
@@ -15,6 +16,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("VECTOR_KERNELS", tempsample_core::simd::available())?;
     m.add_function(wrap_pyfunction!(column_pool::_column_pool_bytes, m)?)?;
     m.add_function(wrap_pyfunction!(column_pool::_column_pool_clear, m)?)?;
+    m.add_function(wrap_pyfunction!(checksum::crc32c, m)?)?;
     engine::register(m)?;
     store::register(m)?;
     Ok(())

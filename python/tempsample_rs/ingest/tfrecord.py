@@ -4,9 +4,8 @@
   ``data``, ``uint32 masked_crc32c(data)`` (little-endian; ``mask(c) = ((c >> 15) | (c << 17))
   + 0xa282ead8``). :func:`read_records` checks both CRCs and reports truncation; GZIP-compressed
   files are detected by their magic bytes.
-- CRC32C (Castagnoli): :func:`crc32c` uses ``google_crc32c`` or ``crc32c`` when installed,
-  else a numpy implementation that runs many byte lanes at once and merges them with GF(2)
-  shift operators (hundreds of MB/s on large records; a table loop for short ones).
+- CRC32C (Castagnoli): :func:`crc32c` is the Rust core's (the ``crc32c`` crate: the CPU's CRC
+  instructions where it has them), with the GIL released on large records.
 - A minimal protobuf wire-format decoder for ``Example{features}``, ``Features{map<string,
   Feature>}``, ``Feature{bytes_list | float_list | int64_list}`` (packed and unpacked repeated
   fields) and ``SequenceExample{context, feature_lists}`` / ``FeatureLists{map<string,
@@ -27,6 +26,7 @@ from typing import Any, Dict, Iterator, List, Optional, Tuple, Union
 
 import numpy as np
 
+from tempsample_rs._core import crc32c as _core_crc32c
 from tempsample_rs.errors import IngestError
 
 __all__ = [
@@ -63,165 +63,10 @@ class ProtoError(IngestError):
 
 # -- CRC32C -----------------------------------------------------------------------------------
 
-_POLY = 0x82F63B78  # Castagnoli, reflected
-
-
-def _make_table() -> np.ndarray:
-    table = np.zeros(256, dtype=np.uint32)
-    for i in range(256):
-        c = i
-        for _ in range(8):
-            c = (c >> 1) ^ (_POLY if c & 1 else 0)
-        table[i] = c
-    return table
-
-
-_TABLE = _make_table()
-_TABLE_LIST = [int(x) for x in _TABLE]
-
-
-def _crc_update_py(crc: int, data: Union[bytes, memoryview]) -> int:
-    t = _TABLE_LIST
-    for b in bytes(data):
-        crc = t[(crc ^ b) & 0xFF] ^ (crc >> 8)
-    return crc
-
-
-# A linear map on 32-bit CRC registers, as its 32 columns (image of bit j).
-def _apply(cols: List[int], x: int) -> int:
-    out = 0
-    j = 0
-    while x:
-        if x & 1:
-            out ^= cols[j]
-        x >>= 1
-        j += 1
-    return out
-
-
-def _compose(a: List[int], b: List[int]) -> List[int]:
-    """Columns of a ∘ b."""
-    return [_apply(a, c) for c in b]
-
-
-_ZERO_BYTE = [_TABLE_LIST[(1 << j) & 0xFF] ^ ((1 << j) >> 8) for j in range(32)]
-
-
-def _shift_operator(nbytes: int) -> List[int]:
-    """Columns of 'feed nbytes zero bytes through the register'."""
-    result = [1 << j for j in range(32)]
-    base = _ZERO_BYTE
-    while nbytes:
-        if nbytes & 1:
-            result = _compose(base, result)
-        nbytes >>= 1
-        if nbytes:
-            base = _compose(base, base)
-    return result
-
-
-def _byte_tables(cols: List[int]) -> np.ndarray:
-    """``[4, 256]`` tables so that ``M(x) = T0[x & 255] ^ T1[x >> 8 & 255] ^ ...``."""
-    c = np.array(cols, dtype=np.uint32).reshape(4, 8)
-    v = np.arange(256)
-    bits = ((v[:, None] >> np.arange(8)[None, :]) & 1).astype(bool)  # [256, 8]
-    return np.stack(
-        [
-            np.bitwise_xor.reduce(np.where(bits, c[k][None, :], 0).astype(np.uint32), axis=1)
-            for k in range(4)
-        ]
-    )
-
-
-_LEVEL_TABLES: Dict[int, List[np.ndarray]] = {}
-_WORD_TABLES: List[np.ndarray] = []
-
-
-def _level_tables(lane: int, levels: int) -> List[np.ndarray]:
-    """Byte tables of the shift operators for ``lane * 2^i`` zero bytes, i < levels."""
-    have = _LEVEL_TABLES.setdefault(lane, [])
-    if len(have) < levels:
-        cols = _shift_operator(lane << len(have))
-        while len(have) < levels:
-            have.append(_byte_tables(cols))
-            cols = _compose(cols, cols)
-    return have
-
-
-def _word_tables() -> Tuple[np.ndarray, np.ndarray]:
-    """16-bit tables of 'feed four zero bytes': ``shift4(x) = TA[x & 0xFFFF] ^ TB[x >> 16]``."""
-    if not _WORD_TABLES:
-        b = _byte_tables(_shift_operator(4))
-        x = np.arange(1 << 16)
-        _WORD_TABLES.append(b[0][x & 0xFF] ^ b[1][x >> 8])
-        _WORD_TABLES.append(b[2][x & 0xFF] ^ b[3][x >> 8])
-    return _WORD_TABLES[0], _WORD_TABLES[1]
-
-
-def _crc32c_numpy(data: Union[bytes, memoryview]) -> int:
-    """CRC32C over many lanes at once: lane ``i`` covers bytes ``[i L, (i + 1) L)``, a
-    4-byte step updates every lane's register with two 16-bit table lookups, and a tree of
-    GF(2) shift operators merges neighbouring lanes."""
-    n = len(data)
-    if n < 256:
-        return _crc_update_py(0xFFFFFFFF, data) ^ 0xFFFFFFFF
-    lane = 64
-    while lane < 4096 and lane * lane * 4 < n:
-        lane *= 2
-    k = -(-n // lane)
-    buf = np.zeros(k * lane, dtype=np.uint8)
-    body = buf[k * lane - n :]
-    body[:] = np.frombuffer(data, dtype=np.uint8)
-    # The initial register 0xFFFFFFFF equals XOR-ing it into the first four bytes; leading
-    # zero bytes leave a zero register unchanged, so the front padding is free.
-    body[:4] ^= 0xFF
-    words = np.ascontiguousarray(buf.view("<u4").reshape(k, lane // 4).T)
-    ta, tb = _word_tables()
-    r = np.zeros(k, dtype=np.uint32)
-    for w in words:
-        r ^= w
-        r = ta[r & 0xFFFF] ^ tb[r >> 16]
-    levels = max(int(k - 1).bit_length(), 0)
-    tables = _level_tables(lane, levels)
-    level = 0
-    while len(r) > 1:
-        if len(r) % 2:  # a zero lane in front stands for more leading zero bytes
-            r = np.concatenate((np.zeros(1, dtype=np.uint32), r))
-        t = tables[level]
-        left, right = r[0::2], r[1::2]
-        r = (
-            t[0][left & 0xFF]
-            ^ t[1][(left >> 8) & 0xFF]
-            ^ t[2][(left >> 16) & 0xFF]
-            ^ t[3][left >> 24]
-            ^ right
-        )
-        level += 1
-    return int(r[0]) ^ 0xFFFFFFFF
-
-
-def _pick_crc() -> Any:
-    try:
-        import google_crc32c  # type: ignore[import-not-found]
-
-        return lambda data: int(google_crc32c.value(bytes(data)))
-    except ImportError:
-        pass
-    try:
-        import crc32c as _crc32c  # type: ignore[import-not-found]
-
-        return lambda data: int(_crc32c.crc32c(bytes(data)))
-    except ImportError:
-        pass
-    return _crc32c_numpy
-
-
-_CRC = _pick_crc()
-
 
 def crc32c(data: Union[bytes, bytearray, memoryview]) -> int:
-    """CRC32C (Castagnoli) of ``data``, as TFRecord uses it."""
-    return int(_CRC(data))
+    """CRC32C (Castagnoli) of ``data``, as TFRecord uses it (the core's hardware CRC)."""
+    return int(_core_crc32c(data))
 
 
 def masked_crc32c(data: Union[bytes, bytearray, memoryview]) -> int:
