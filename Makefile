@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.deps-installed
 
-.PHONY: setup build demo test test-fast test-rust test-python lint bench clean
+.PHONY: setup build demo test test-fast test-rust test-python test-wheel lint bench clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -46,7 +46,11 @@ lint: setup
 	$(BIN)/ruff format --check python tests benchmarks examples
 	$(BIN)/python -m mypy.stubtest tempsample_rs._core --allowlist .stubtest-allowlist
 
-test: setup test-rust test-python lint
+# The suite again against the wheel maturin builds, installed into a clean venv.
+test-wheel: setup
+	bash .ci/test-wheel
+
+test: setup test-rust test-python lint test-wheel
 
 # The core crate's tests and every Python test that needs neither MuJoCo nor an experiment run.
 test-fast: setup
