@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.deps-installed
 
-.PHONY: setup build demo test test-fast test-rust test-python test-wheel lint bench clean
+.PHONY: setup build demo test test-fast test-rust test-python test-wheel lint docs bench clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -46,11 +46,18 @@ lint: setup
 	$(BIN)/ruff format --check python tests benchmarks examples
 	$(BIN)/python -m mypy.stubtest tempsample_rs._core --allowlist .stubtest-allowlist
 
+# API reference (HTML under site/api) from the docstrings and the core's stub; a warning fails it.
+API_MODULES = tempsample_rs tempsample_rs.torch tempsample_rs.store tempsample_rs.errors \
+	tempsample_rs.extras tempsample_rs.remote tempsample_rs.planning tempsample_rs.reporting \
+	tempsample_rs.mixtures tempsample_rs.stats tempsample_rs.policy tempsample_rs.ingest tempsample_rs.sim
+docs: setup
+	$(BIN)/python -W error -m pdoc --docformat google -o site/api $(API_MODULES)
+
 # The suite again against the wheel maturin builds, installed into a clean venv.
 test-wheel: setup
 	bash .ci/test-wheel
 
-test: setup test-rust test-python lint test-wheel
+test: setup test-rust test-python lint docs test-wheel
 
 # The core crate's tests and every Python test that needs neither MuJoCo nor an experiment run.
 test-fast: setup
