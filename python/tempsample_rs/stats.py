@@ -70,8 +70,10 @@ def moments_of(rows: np.ndarray) -> Moments:
     """Exact two-pass moments of ``rows`` (``[T, ...]``), per element, in float64."""
     x = np.asarray(rows).astype(np.float64, copy=False)
     n = x.shape[0]
-    mean = x.mean(axis=0)
-    m2 = np.square(x - mean).sum(axis=0)
+    # inf - inf is NaN here on purpose: an element that held a non-finite value gets null stats.
+    with np.errstate(invalid="ignore"):
+        mean = x.mean(axis=0)
+        m2 = np.square(x - mean).sum(axis=0)
     return n, mean, m2, x.min(axis=0), x.max(axis=0)
 
 
