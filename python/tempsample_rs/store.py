@@ -503,6 +503,28 @@ class Store:
         return self._shards
 
     @property
+    def shard_frame_starts(self) -> np.ndarray:
+        """Global frame id at which each shard begins (int64, read-only): the writer fills
+        shards in episode order, so shard s holds ids ``starts[s] .. starts[s + 1] - 1``.
+        What ``ShardLocal(shard_starts=...)`` takes."""
+        counts = [int(s["num_frames"]) for s in self.manifest["shards"]]
+        starts = np.zeros(len(counts), dtype=np.int64)
+        if counts:
+            np.cumsum(counts[:-1], out=starts[1:])
+        starts.setflags(write=False)
+        return starts
+
+    @property
+    def shard_bytes(self) -> List[int]:
+        """Size in bytes of each shard file (from the manifest)."""
+        return [int(s["num_bytes"]) for s in self.manifest["shards"]]
+
+    @property
+    def cache_bytes(self) -> Optional[int]:
+        """A remote store's cache bound in bytes (``None``: unbounded, or a local store)."""
+        return None if self._remote is None else self._remote.cache_bytes
+
+    @property
     def features(self) -> Dict[str, Dict[str, Any]]:
         """Feature schema: name -> ``{"dtype": str, "shape": [..]}``."""
         return {

@@ -19,6 +19,7 @@ import hashlib
 import json
 import math
 import os
+import warnings
 from pathlib import Path
 from typing import Any, Dict, Iterator, List, Mapping, Optional, Sequence, Union
 
@@ -26,7 +27,7 @@ import numpy as np
 import torch
 from torch.utils.data import IterableDataset, Sampler, get_worker_info
 
-from tempsample_rs._core import IndexSampler, Schedule, TaskMixture, rank_slice
+from tempsample_rs._core import IndexSampler, Schedule, ShardLocal, TaskMixture, rank_slice
 from tempsample_rs.errors import InvalidArgumentError, ResumeStateError
 from tempsample_rs.mixtures import task_sizes
 from tempsample_rs.stats import normalizer_for_store
@@ -107,6 +108,10 @@ def _check_state(state: Any, config: Dict[str, Any], kind: str) -> Dict[str, Any
         for key, value in config.items()
         if theirs.get(key) != value
     ]
+    # Keys present only when a feature is on (e.g. locality) must be named when absent now.
+    differ += [
+        f"{key}: saved {value!r}, now None" for key, value in theirs.items() if key not in config
+    ]
     if differ:
         raise ResumeStateError(
             f"{kind} state was saved for a different configuration, so resuming would continue "
@@ -165,6 +170,13 @@ class TemperatureSampledDataset(IterableDataset):
             download in the background the shards of this worker's next ``prefetch_batches``
             batches (default 4; ``0`` turns it off). Only timing changes: the batches, their
             order and ``state_dict`` are the same. Ignored for local stores.
+        locality: A :class:`~tempsample_rs.ShardLocal` (without replacement only): each
+            task's frames are read ``window`` blocks (never crossing a shard) at a time, so a
+            remote store's cache holds a bounded working set; the task shares are unchanged.
+            Its ``shard_starts`` are filled from ``store.shard_frame_starts``. Part of the
+            configuration: a state saved with other locality settings is refused. Warns
+            (``UserWarning``) when the store's ``cache_bytes`` is below
+            ``sampler.working_set_bytes(store)``. See ``docs/remote.md``.
 
     Each batch is a dict of tensors: the features (and windows), ``*_is_pad``, ``index``,
     ``episode_index``, ``frame_index``, ``task_index`` (int64 ``[B]``) and ``step`` (0-d).
@@ -187,8 +199,13 @@ class TemperatureSampledDataset(IterableDataset):
         gather_threads: Optional[int] = None,
         normalize: Any = None,
         prefetch_batches: Optional[int] = None,
+        locality: Optional[ShardLocal] = None,
     ) -> None:
         super().__init__()
+        if locality is not None and not isinstance(locality, ShardLocal):
+            raise InvalidArgumentError(
+                f"locality must be a tempsample_rs.ShardLocal or None, got {locality!r}"
+            )
         if prefetch_batches is not None and (
             isinstance(prefetch_batches, bool)
             or not isinstance(prefetch_batches, (int, np.integer))
@@ -211,6 +228,9 @@ class TemperatureSampledDataset(IterableDataset):
         )
         self.mixture = resolve_mixture(mixture, sizes)
         steps_per_segment = max(1, math.ceil(self.total_steps / DEFAULT_SEGMENTS))
+        if locality is not None:
+            locality = locality.with_shard_starts(self.store.shard_frame_starts)
+        self.locality = locality
         self.sampler = IndexSampler(
             self.store.episode_lengths,
             self.store.episode_tasks,
@@ -220,6 +240,7 @@ class TemperatureSampledDataset(IterableDataset):
             replacement=replacement,
             segment_size=steps_per_segment * self.global_batch_size,
             num_tasks=self.store.num_tasks,
+            locality=locality,
         )
         self.seed = seed
         manifest = self.store.manifest
@@ -234,6 +255,12 @@ class TemperatureSampledDataset(IterableDataset):
             "total_steps": self.total_steps,
             "global_batch_size": self.global_batch_size,
         }
+        if locality is not None:
+            # Only when on, so configurations without locality keep their fingerprints.
+            self._config["locality"] = (
+                f"ShardLocal(window={locality.window}, block_frames={locality.block_frames})"
+            )
+            self._warn_if_cache_too_small()
         self._normalizer = normalizer_for_store(self.store, normalize, self.features)
         self._config["normalize"] = (
             None if self._normalizer is None else self._normalizer.describe()
@@ -242,6 +269,22 @@ class TemperatureSampledDataset(IterableDataset):
         self._next_step = 0
         self._worker_resume: Optional[Dict[str, int]] = None
         self._layout: Optional[Any] = None
+
+    def _warn_if_cache_too_small(self) -> None:
+        cache = self.store.cache_bytes
+        if cache is None:
+            return
+        need = self.sampler.working_set_bytes(self.store)
+        if cache < need:
+            warnings.warn(
+                f"cache_bytes = {cache} is below the {need} bytes the locality windows need "
+                f"(sampler.working_set_bytes: window={self.sampler.locality.window} blocks of "
+                f"each of {self.store.num_tasks} tasks, plus the next window): shards will be "
+                "evicted before their window is done and downloaded again; raise cache_bytes "
+                "or lower ShardLocal.window",
+                UserWarning,
+                stacklevel=3,
+            )
 
     # -- stream --------------------------------------------------------------------------
 

@@ -5,6 +5,7 @@
 //! - [`alias`]: Vose alias tables for O(1) draws from a discrete distribution.
 //! - [`schedule`] and [`mixture`]: the temperature policy p_i ∝ (w_i n_i)^(1/tau(t)) and friends.
 //! - [`sampler`]: the global index stream over an episode table, with and without replacement.
+//! - [`locality`]: shard-local frame order (windows of blocks that never cross a shard).
 //! - [`simd`]: AVX-512 versions of the sampler's hot loops (chosen at run time, bit-identical).
 //! - [`partition`]: splitting global batches over ranks and DataLoader workers.
 //! - [`store`]: the sharded safetensors trajectory store (writer, mmap reader, window gather).
@@ -17,6 +18,7 @@ pub mod alias;
 pub mod episodes;
 pub mod error;
 pub mod huge_pages;
+pub mod locality;
 mod lookup;
 pub mod mixture;
 pub mod parallel;

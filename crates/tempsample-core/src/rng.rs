@@ -30,6 +30,12 @@ pub mod stream {
     pub const FRAME: u64 = 1;
     /// Permutation keys: stream `PERMUTATION + 2 * task (+ 1)`, counter = task epoch.
     pub const PERMUTATION: u64 = 1 << 40;
+    /// Shard-local order: block permutation keys, stream `LOCALITY_BLOCKS + task`, counter =
+    /// task epoch.
+    pub const LOCALITY_BLOCKS: u64 = 1 << 41;
+    /// Shard-local order: window permutation keys, stream `LOCALITY_WINDOWS + task`, counter =
+    /// task epoch (the window number is mixed in after).
+    pub const LOCALITY_WINDOWS: u64 = 1 << 42;
     /// Free for users of the engine (data generators in experiments, etc.).
     pub const USER: u64 = 1 << 48;
 }

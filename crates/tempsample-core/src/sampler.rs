@@ -11,6 +11,7 @@ use crate::alias::{AliasTable, AliasView};
 use crate::episodes::{EpisodeTable, LookupView};
 use crate::error::{Result, SampleError};
 use crate::huge_pages::{assume_init_vec, uninit_vec};
+use crate::locality::{EpochOrder, LocalityPlan, ShardLocal, Window};
 use crate::lookup::{fill_rows, Block, Outputs, RowSource, BLOCK};
 use crate::mixture::{Mixture, MixtureKind};
 use crate::parallel::{for_each_chunk, for_each_range, split, SharedSlice};
@@ -33,6 +34,8 @@ pub const DEFAULT_SEGMENTS: u64 = 1000;
 const PARALLEL_THRESHOLD: usize = 1 << 16;
 const MAX_CACHED_TABLES: usize = 64;
 const MAX_CHECKPOINTS: usize = 256;
+/// Cached block orders of task epochs (shard-local order) before the cache is cleared.
+const MAX_CACHED_ORDERS: usize = 256;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct SamplerConfig {
@@ -65,10 +68,26 @@ pub struct IndexSampler {
     fingerprint: String,
     /// Use the vector kernels (same values; see `simd`).
     simd: bool,
+    /// Shard-local frame order (without replacement), when on.
+    locality: Option<LocalityPlan>,
+    /// Block orders of (task, epoch), shared by the passes that draw from them.
+    epoch_orders: Mutex<HashMap<(usize, u64), Arc<EpochOrder>>>,
 }
 
 impl IndexSampler {
     pub fn new(table: EpisodeTable, mixture: Mixture, config: SamplerConfig) -> Result<Self> {
+        Self::with_locality(table, mixture, config, None)
+    }
+
+    /// A sampler whose frames within each task follow the shard-local order of `locality`
+    /// (see [`crate::locality`]); None is [`IndexSampler::new`]. The task draws are the same
+    /// either way. Locality needs sampling without replacement.
+    pub fn with_locality(
+        table: EpisodeTable,
+        mixture: Mixture,
+        config: SamplerConfig,
+        locality: Option<ShardLocal>,
+    ) -> Result<Self> {
         if config.total_samples == 0 {
             return Err(SampleError::InvalidArgument(
                 "total_samples = 0; the schedule needs the length of training (> 0)".into(),
@@ -111,7 +130,18 @@ impl IndexSampler {
         } else {
             None
         };
-        let fingerprint = fingerprint(&table, &mixture, &config, segment_size);
+        if locality.is_some() && config.replacement {
+            return Err(SampleError::InvalidArgument(
+                "locality=ShardLocal(...) orders frames without replacement; with \
+                 replacement=True every draw is an independent uniform frame, so there is no \
+                 order to make shard-local (use replacement=False)"
+                    .into(),
+            ));
+        }
+        let locality = locality
+            .map(|l| LocalityPlan::new(&table, &l))
+            .transpose()?;
+        let fingerprint = fingerprint(&table, &mixture, &config, segment_size, locality.as_ref());
         Ok(Self {
             rng: CounterRng::new(config.seed),
             task_base: CounterRng::new(config.seed).base(stream::TASK),
@@ -125,7 +155,73 @@ impl IndexSampler {
             checkpoints: Mutex::new(BTreeMap::new()),
             fingerprint,
             simd: simd::available(),
+            locality,
+            epoch_orders: Mutex::new(HashMap::new()),
         })
+    }
+
+    /// The shard-local settings, when on.
+    pub fn locality(&self) -> Option<&ShardLocal> {
+        self.locality.as_ref().map(|p| p.settings())
+    }
+
+    /// Shard-local order: (first task offset, frames, shard) of each block of `task`, in task
+    /// order; None when locality is off.
+    pub fn locality_blocks(&self, task: usize) -> Option<Vec<(u64, u64, u32)>> {
+        let plan = self.locality.as_ref()?;
+        (task < self.table.num_tasks()).then(|| plan.blocks(task).collect())
+    }
+
+    /// Cache bytes the shard-local order needs at most, given each shard's size in bytes: per
+    /// task, the `windows * window` largest distinct shards its blocks lie in (the window being
+    /// read plus `windows - 1` fetched ahead), summed over tasks and capped at the total of all
+    /// shards. Returns (total, per task); None when locality is off (frames are then spread
+    /// over every shard of a task).
+    pub fn working_set_bytes(
+        &self,
+        shard_bytes: &[u64],
+        windows: u64,
+    ) -> Result<Option<(u64, Vec<u64>)>> {
+        let Some(plan) = &self.locality else {
+            return Ok(None);
+        };
+        let all: u64 = shard_bytes.iter().sum();
+        let mut per_task = Vec::with_capacity(self.table.num_tasks());
+        for task in 0..self.table.num_tasks() {
+            let mut shards: Vec<u32> = plan.blocks(task).map(|(_, _, s)| s).collect();
+            shards.sort_unstable();
+            shards.dedup();
+            let mut sizes = Vec::with_capacity(shards.len());
+            for s in shards {
+                let Some(&bytes) = shard_bytes.get(s as usize) else {
+                    return Err(SampleError::InvalidArgument(format!(
+                        "shard_bytes has {} entries, but ShardLocal.shard_starts puts frames in \
+                         shard {s}; give one size per shard start",
+                        shard_bytes.len()
+                    )));
+                };
+                sizes.push(bytes);
+            }
+            sizes.sort_unstable_by(|a, b| b.cmp(a));
+            let take = windows.saturating_mul(plan.settings().window) as usize;
+            per_task.push(sizes.iter().take(take).sum::<u64>());
+        }
+        let total = per_task.iter().sum::<u64>().min(all);
+        Ok(Some((total, per_task)))
+    }
+
+    /// Block order of (task, epoch), cached: consecutive calls share it.
+    fn epoch_order(&self, plan: &LocalityPlan, task: usize, epoch: u64) -> Arc<EpochOrder> {
+        let mut cache = self.epoch_orders.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(o) = cache.get(&(task, epoch)) {
+            return o.clone();
+        }
+        let order = Arc::new(plan.epoch_order(&self.rng, task, epoch));
+        if cache.len() >= MAX_CACHED_ORDERS.max(2 * self.table.num_tasks()) {
+            cache.clear();
+        }
+        cache.insert((task, epoch), order.clone());
+        order
     }
 
     /// Turns the vector kernels off (or back on, where the CPU has them). The stream is the
@@ -452,6 +548,28 @@ impl IndexSampler {
         let task_frames = self.table.task_frames();
         for_each_chunk(&chunks, |c, range| {
             let first = start + range.start as u64;
+            if let Some(plan) = &self.locality {
+                let tasks = task_frames.len();
+                let mut source = LocalFrames {
+                    sampler: self,
+                    plan,
+                    segments: SegmentTables::new(&tables, start, self.segment_size, first),
+                    start,
+                    task_base: self.task_base,
+                    cursors: Cursors::new(&chunk_cursors[c], task_frames),
+                    window_end: vec![0; tasks],
+                    window_begin: vec![0; tasks],
+                    windows: Vec::new(),
+                };
+                // SAFETY: as below; LocalFrames draws tasks from the alias tables and frames
+                // below the task's size (a window maps onto its blocks' frames).
+                unsafe { fill_rows(&self.table, &outs, range, &mut source, self.simd) };
+                if c == chunks.len() - 1 {
+                    *end_cursors.lock().unwrap_or_else(|e| e.into_inner()) =
+                        source.cursors.values();
+                }
+                return;
+            }
             let mut source = PermutedFrames {
                 rng: self.rng,
                 segments: SegmentTables::new(&tables, start, self.segment_size, first),
@@ -478,16 +596,87 @@ impl IndexSampler {
         Ok(())
     }
 
-    /// Index memory in bytes (episode table + cached alias tables).
+    /// Index memory in bytes (episode table + cached alias tables and block orders).
     pub fn memory_bytes(&self) -> usize {
         let cached: usize = self
             .tables
             .lock()
             .map(|c| c.values().map(|t| t.memory_bytes()).sum())
             .unwrap_or(0);
+        let orders: usize = self
+            .epoch_orders
+            .lock()
+            .map(|c| c.values().map(|o| o.memory_bytes()).sum())
+            .unwrap_or(0);
         self.table.memory_bytes()
             + cached
+            + orders
             + self.static_table.as_ref().map_or(0, |t| t.memory_bytes())
+    }
+}
+
+/// Rows without replacement in shard-local order: the task from the alias table and its
+/// cursor as in [`PermutedFrames`]; the position within the task epoch is mapped through the
+/// epoch's window holding it (see [`crate::locality`]). Scalar only: this order is for stores
+/// read over a network, where the draw is not the bottleneck.
+struct LocalFrames<'a> {
+    sampler: &'a IndexSampler,
+    plan: &'a LocalityPlan,
+    segments: SegmentTables<'a>,
+    start: u64,
+    task_base: u64,
+    /// `slot` indexes `windows` (the task's current window) instead of a permutation.
+    cursors: Cursors<'a>,
+    /// Per task: the epoch positions its current window covers.
+    window_begin: Vec<u64>,
+    window_end: Vec<u64>,
+    windows: Vec<Window>,
+}
+
+impl RowSource for LocalFrames<'_> {
+    #[inline(always)]
+    fn draw(&mut self, i: usize) -> (usize, u64, u32) {
+        let g = self.start + i as u64;
+        let task = self.segments.at(g).draw(CounterRng::at(self.task_base, g)) as usize;
+        let c = &mut self.cursors;
+        let pos = c.pos[task];
+        if c.slot[task] == simd::NO_SLOT || pos >= self.window_end[task] {
+            let order = self.sampler.epoch_order(self.plan, task, c.epoch[task]);
+            let window = self.plan.window_at(&order, task, pos);
+            self.window_begin[task] = window.begin;
+            self.window_end[task] = window.end;
+            c.slot[task] = self.windows.len() as u64;
+            self.windows.push(window);
+        }
+        let pending = (task, pos - self.window_begin[task], c.slot[task] as u32);
+        c.pos[task] += 1;
+        if c.pos[task] == c.frames[task] {
+            c.pos[task] = 0;
+            c.epoch[task] += 1;
+            c.slot[task] = simd::NO_SLOT;
+        }
+        pending
+    }
+
+    #[inline(always)]
+    fn frame(&self, r: u64, slot: u32) -> u64 {
+        self.windows[slot as usize].frame(r)
+    }
+
+    /// Drops finished windows once they pile up: only the tasks' current ones can still be
+    /// referred to (earlier blocks' pending values are resolved by now).
+    fn begin_block(&mut self, _first_row: usize, _len: usize) {
+        if self.windows.len() <= 2 * self.cursors.frames.len() + 64 {
+            return;
+        }
+        let mut kept = Vec::with_capacity(self.cursors.frames.len());
+        for slot in &mut self.cursors.slot {
+            if *slot != simd::NO_SLOT {
+                kept.push(self.windows[*slot as usize].clone());
+                *slot = (kept.len() - 1) as u64;
+            }
+        }
+        self.windows = kept;
     }
 }
 
@@ -902,6 +1091,7 @@ fn fingerprint(
     mixture: &Mixture,
     config: &SamplerConfig,
     segment_size: u64,
+    locality: Option<&LocalityPlan>,
 ) -> String {
     let mut h = Xxh3::new();
     h.update(format!("tempsample-sampler/{SAMPLER_FORMAT}").as_bytes());
@@ -917,5 +1107,9 @@ fn fingerprint(
     h.update(&config.seed.to_le_bytes());
     h.update(&[config.replacement as u8]);
     h.update(&segment_size.to_le_bytes());
+    // Absent when off, so fingerprints without locality stay as they were.
+    if let Some(plan) = locality {
+        plan.hash_into(&mut h);
+    }
     format!("{:016x}", h.digest())
 }

@@ -8,6 +8,7 @@ use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyTuple};
 use pyo3::BoundObject;
 use tempsample_core::episodes::EpisodeTable;
+use tempsample_core::locality;
 use tempsample_core::mixture::Mixture;
 use tempsample_core::partition;
 use tempsample_core::sampler::{self, SampleOut, SamplerConfig};
@@ -292,6 +293,135 @@ impl TaskMixture {
     }
 }
 
+/// Shard-local frame order for sampling without replacement (streaming from object storage).
+///
+/// `ShardLocal(window, block_frames=None, shard_starts=None)`. Each task's frames are cut into
+/// blocks that never cross a shard (a block is the task's frames in one shard, split further
+/// into pieces of at most `block_frames`); each task epoch draws its blocks in a keyed order,
+/// `window` consecutive blocks at a time, and the frames of a window in a keyed permutation of
+/// the window. Task draws and so the task probabilities are unchanged; each frame is still drawn
+/// once per task epoch; at any moment a task reads from at most `window` blocks.
+/// `shard_starts`: the global frame ids at which shards begin (`store.shard_frame_starts`;
+/// `TemperatureSampledDataset` fills them from its store). Without them the whole table is one
+/// shard and blocks come from `block_frames` alone.
+#[pyclass(module = "tempsample_rs._core", frozen)]
+#[derive(Clone)]
+pub struct ShardLocal {
+    pub inner: locality::ShardLocal,
+    /// Whether shard_starts were given (None and [] differ for `with_shard_starts`).
+    has_starts: bool,
+}
+
+#[pymethods]
+impl ShardLocal {
+    #[new]
+    #[pyo3(signature = (window, block_frames=None, shard_starts=None))]
+    fn new(
+        py: Python<'_>,
+        window: i64,
+        block_frames: Option<i64>,
+        shard_starts: Option<&Bound<'_, PyAny>>,
+    ) -> PyResult<Self> {
+        let window = non_negative(window, "ShardLocal.window")?;
+        if window == 0 {
+            return Err(py_error(
+                "InvalidArgumentError",
+                "ShardLocal.window = 0; expected a number of blocks >= 1",
+            ));
+        }
+        let block_frames = block_frames
+            .map(|b| non_negative(b, "ShardLocal.block_frames"))
+            .transpose()?;
+        if block_frames == Some(0) {
+            return Err(py_error(
+                "InvalidArgumentError",
+                "ShardLocal.block_frames = 0; expected a number of frames >= 1 (or None)",
+            ));
+        }
+        let starts = shard_starts
+            .map(|s| {
+                i64_vec(py, s, "ShardLocal.shard_starts")?
+                    .into_iter()
+                    .enumerate()
+                    .map(|(i, v)| non_negative(v, &format!("ShardLocal.shard_starts[{i}]")))
+                    .collect::<PyResult<Vec<u64>>>()
+            })
+            .transpose()?;
+        Ok(Self {
+            has_starts: starts.is_some(),
+            inner: locality::ShardLocal {
+                window,
+                block_frames,
+                shard_starts: starts.unwrap_or_default(),
+            },
+        })
+    }
+
+    /// Blocks per window.
+    #[getter]
+    fn window(&self) -> u64 {
+        self.inner.window
+    }
+
+    /// Most frames per block (None: a task's whole run of frames in a shard).
+    #[getter]
+    fn block_frames(&self) -> Option<u64> {
+        self.inner.block_frames
+    }
+
+    /// Global frame ids at which shards begin (int64), or None when not given.
+    #[getter]
+    fn shard_starts<'py>(&self, py: Python<'py>) -> Option<Bound<'py, PyArray1<i64>>> {
+        self.has_starts.then(|| {
+            PyArray1::from_vec(
+                py,
+                self.inner.shard_starts.iter().map(|&s| s as i64).collect(),
+            )
+        })
+    }
+
+    /// The same settings with `shard_starts` replaced.
+    fn with_shard_starts(&self, py: Python<'_>, shard_starts: &Bound<'_, PyAny>) -> PyResult<Self> {
+        Self::new(
+            py,
+            self.inner.window as i64,
+            self.inner.block_frames.map(|b| b as i64),
+            Some(shard_starts),
+        )
+    }
+
+    fn __eq__(&self, other: &Bound<'_, PyAny>) -> bool {
+        other
+            .cast::<ShardLocal>()
+            .is_ok_and(|o| o.get().inner == self.inner && o.get().has_starts == self.has_starts)
+    }
+
+    fn __repr__(&self) -> String {
+        let starts = if self.has_starts {
+            format!("<{} shard starts>", self.inner.shard_starts.len())
+        } else {
+            "None".into()
+        };
+        format!(
+            "ShardLocal(window={}, block_frames={}, shard_starts={starts})",
+            self.inner.window,
+            self.inner
+                .block_frames
+                .map_or("None".to_string(), |b| b.to_string()),
+        )
+    }
+
+    fn __reduce__<'py>(
+        slf: &Bound<'py, Self>,
+    ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyTuple>)> {
+        let py = slf.py();
+        let me = slf.get();
+        let args =
+            (me.inner.window, me.inner.block_frames, me.shard_starts(py)).into_pyobject(py)?;
+        Ok((slf.get_type().into_any(), args))
+    }
+}
+
 /// The global sample stream over an episode table.
 ///
 /// `IndexSampler(episode_lengths, episode_tasks, mixture, total_samples, seed=0,
@@ -300,14 +430,43 @@ impl TaskMixture {
 /// returns the same arrays whatever was called before, in any process. `total_samples` is the
 /// length of training (schedule progress is g / total_samples); samples past it use the end
 /// temperature. `segment_size` (default ceil(total / 1000)) is how many consecutive samples
-/// share one alias table. `num_tasks` defaults to 1 + the largest task id.
+/// share one alias table. `num_tasks` defaults to 1 + the largest task id. `locality`: a
+/// `ShardLocal` orders each task's frames shard-locally (without replacement only; the task
+/// draws are the same); it is part of the fingerprint.
 #[pyclass(module = "tempsample_rs._core", frozen)]
 pub struct IndexSampler {
     pub inner: sampler::IndexSampler,
     mixture: Py<TaskMixture>,
+    locality: Option<Py<ShardLocal>>,
 }
 
 impl IndexSampler {
+    /// (total, per task) of `working_set_bytes`, from a Store or a list of shard sizes.
+    fn working_set(
+        &self,
+        py: Python<'_>,
+        store: &Bound<'_, PyAny>,
+        windows: i64,
+    ) -> PyResult<(u64, Vec<u64>)> {
+        let windows = non_negative(windows, "windows")?;
+        let sizes = match store.getattr("shard_bytes") {
+            Ok(s) => s,
+            Err(_) => store.clone(),
+        };
+        let sizes: Vec<u64> = i64_vec(py, &sizes, "shard_bytes")?
+            .into_iter()
+            .enumerate()
+            .map(|(i, b)| non_negative(b, &format!("shard_bytes[{i}]")))
+            .collect::<PyResult<_>>()?;
+        match self.inner.working_set_bytes(&sizes, windows).py()? {
+            Some(result) => Ok(result),
+            None => {
+                let all: u64 = sizes.iter().sum();
+                Ok((all, vec![all; self.inner.table().num_tasks()]))
+            }
+        }
+    }
+
     /// Samples `start .. start + count` into four columns (task, episode, frame, index) of at
     /// least `count` elements: `pooled` where the pool had four that fit, else new ones. Runs
     /// without the GIL; the pool itself is only touched with it held (see `sample`).
@@ -339,7 +498,7 @@ impl IndexSampler {
 #[pymethods]
 impl IndexSampler {
     #[new]
-    #[pyo3(signature = (episode_lengths, episode_tasks, mixture, total_samples, seed=0, replacement=false, segment_size=None, num_tasks=None))]
+    #[pyo3(signature = (episode_lengths, episode_tasks, mixture, total_samples, seed=0, replacement=false, segment_size=None, num_tasks=None, locality=None))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -351,6 +510,7 @@ impl IndexSampler {
         replacement: bool,
         segment_size: Option<i64>,
         num_tasks: Option<i64>,
+        locality: Option<Py<ShardLocal>>,
     ) -> PyResult<Self> {
         let lengths = i64_vec(py, episode_lengths, "episode_lengths")?;
         let tasks = i64_vec(py, episode_tasks, "episode_tasks")?;
@@ -363,10 +523,11 @@ impl IndexSampler {
             .map(|s| non_negative(s, "segment_size"))
             .transpose()?;
         let mix = mixture.get().inner.clone();
+        let settings = locality.as_ref().map(|l| l.get().inner.clone());
         let inner = py
             .detach(move || {
                 let table = EpisodeTable::new(&lengths, &tasks, num_tasks)?;
-                sampler::IndexSampler::new(
+                sampler::IndexSampler::with_locality(
                     table,
                     mix,
                     SamplerConfig {
@@ -375,10 +536,15 @@ impl IndexSampler {
                         replacement,
                         segment_size,
                     },
+                    settings,
                 )
             })
             .py()?;
-        Ok(Self { inner, mixture })
+        Ok(Self {
+            inner,
+            mixture,
+            locality,
+        })
     }
 
     /// Samples `start .. start + count` as a dict of int64 arrays:
@@ -533,6 +699,42 @@ impl IndexSampler {
         self.mixture.clone_ref(py)
     }
 
+    /// The `ShardLocal` settings, or None (plain order).
+    #[getter]
+    fn locality(&self, py: Python<'_>) -> Option<Py<ShardLocal>> {
+        self.locality.as_ref().map(|l| l.clone_ref(py))
+    }
+
+    /// Bytes of cache the shard-local order needs at most: per task, the `windows * window`
+    /// largest shards its blocks lie in (the window being read, plus `windows - 1` fetched
+    /// ahead), summed over tasks and capped at the store's shard bytes. `store`: a `Store`
+    /// (its `shard_bytes`) or a sequence of shard sizes in bytes. With locality off every
+    /// frame of a task may come from any of its shards: the result is all shard bytes.
+    #[pyo3(signature = (store, windows=2))]
+    fn working_set_bytes(
+        &self,
+        py: Python<'_>,
+        store: &Bound<'_, PyAny>,
+        windows: i64,
+    ) -> PyResult<u64> {
+        Ok(self.working_set(py, store, windows)?.0)
+    }
+
+    /// Per task (int64): the bytes `working_set_bytes` counts for it (before the cap).
+    #[pyo3(signature = (store, windows=2))]
+    fn task_working_set_bytes<'py>(
+        &self,
+        py: Python<'py>,
+        store: &Bound<'py, PyAny>,
+        windows: i64,
+    ) -> PyResult<Bound<'py, PyArray1<i64>>> {
+        let per_task = self.working_set(py, store, windows)?.1;
+        Ok(PyArray1::from_vec(
+            py,
+            per_task.into_iter().map(|b| b as i64).collect(),
+        ))
+    }
+
     #[getter]
     fn total_samples(&self) -> u64 {
         self.inner.config().total_samples
@@ -608,13 +810,17 @@ impl IndexSampler {
 
     fn __repr__(&self) -> String {
         format!(
-            "IndexSampler(num_episodes={}, num_frames={}, num_tasks={}, total_samples={}, seed={}, replacement={})",
+            "IndexSampler(num_episodes={}, num_frames={}, num_tasks={}, total_samples={}, seed={}, replacement={}{})",
             self.inner.table().num_episodes(),
             self.inner.table().num_frames(),
             self.inner.table().num_tasks(),
             self.inner.config().total_samples,
             self.inner.config().seed,
-            self.inner.config().replacement
+            self.inner.config().replacement,
+            self.locality.as_ref().map_or(String::new(), |l| format!(
+                ", locality={}",
+                l.get().__repr__()
+            )),
         )
     }
 
@@ -633,6 +839,7 @@ impl IndexSampler {
             cfg.replacement,
             me.inner.segment_size(),
             me.inner.table().num_tasks(),
+            me.locality(py),
         )
             .into_pyobject(py)?;
         Ok((slf.get_type().into_any(), args))
@@ -660,6 +867,7 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Schedule>()?;
     m.add_class::<TaskMixture>()?;
     m.add_class::<IndexSampler>()?;
+    m.add_class::<ShardLocal>()?;
     m.add_function(wrap_pyfunction!(rank_slice, m)?)?;
     Ok(())
 }

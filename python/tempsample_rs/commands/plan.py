@@ -43,6 +43,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="also run the sampler and report target vs realised shares in three windows",
     )
     p.add_argument("--seed", type=int, default=0, help="sampler seed for --realised")
+    p.add_argument(
+        "--locality",
+        type=int,
+        metavar="K",
+        help="with --store: the cache a ShardLocal(window=K) order needs (working set)",
+    )
+    p.add_argument(
+        "--block-frames", type=int, help="with --locality: ShardLocal's block_frames"
+    )
     p.set_defaults(func=run)
 
 
@@ -101,10 +110,54 @@ def run(args: argparse.Namespace) -> int:
                 int(hi * args.steps) * args.batch_size,
             )
             print("\n" + format_report(sampling_report(sampler, *window, names)))
+    if args.locality is not None:
+        if not args.store:
+            raise InvalidArgumentError("--locality needs --store (its shard layout)")
+        print("\n" + working_set_report(store, mixture, total, args.locality, args.block_frames))
     if args.plot:
         write_plot(args.plot, sizes, names, mixture, total)
         print(f"\nplot written to {args.plot}")
     return 0
+
+
+def working_set_report(store, mixture, total: int, window: int, block_frames) -> str:
+    """Per task: shards and blocks it spans, and the cache its windows need (the window being
+    read plus the next, which prefetch fetches)."""
+    from tempsample_rs._core import IndexSampler, ShardLocal
+
+    locality = ShardLocal(window, block_frames, shard_starts=store.shard_frame_starts)
+    sampler = IndexSampler(
+        store.episode_lengths,
+        store.episode_tasks,
+        mixture,
+        total,
+        num_tasks=store.num_tasks,
+        locality=locality,
+    )
+    per_task = sampler.task_working_set_bytes(store)
+    store_bytes = sum(store.shard_bytes)
+    need = sampler.working_set_bytes(store)
+    lines = [
+        f"locality: ShardLocal(window={window}, block_frames={block_frames}) over "
+        f"{len(store.shard_bytes)} shards ({_human(store_bytes)})",
+        f"{'task':>20}  {'shards':>6}  {'needed':>10}",
+    ]
+    for t, name in enumerate(store.task_names):
+        shards = len(np.unique(store.episode_shards[store.episode_tasks == t]))
+        lines.append(f"{name:>20}  {shards:>6}  {_human(int(per_task[t])):>10}")
+    lines.append(
+        f"working set (sampler.working_set_bytes): {need} bytes = {_human(need)}, "
+        f"{need / max(store_bytes, 1):.1%} of the store; give the cache at least this "
+        "(cache_bytes)"
+    )
+    return "\n".join(lines)
+
+
+def _human(n: int) -> str:
+    for unit, scale in (("GiB", 1 << 30), ("MiB", 1 << 20), ("KiB", 1 << 10)):
+        if n >= scale:
+            return f"{n / scale:.1f} {unit}"
+    return f"{n} B"
 
 
 def write_plot(path: str, sizes, names, mixture, total: int) -> None:
