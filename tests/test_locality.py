@@ -86,9 +86,7 @@ def test_task_shares_per_segment_match_at_a_million_draws(store):
 
 
 @pytest.mark.parametrize("window,block_frames", [(1, None), (2, 16), (3, 5)])
-def test_each_frame_once_per_task_epoch_and_at_most_window_blocks_live(
-    store, window, block_frames
-):
+def test_each_frame_once_per_task_epoch_and_at_most_window_blocks_live(store, window, block_frames):
     s = sampler(store, window, block_frames, total=20_000)
     drawn = s.sample(0, 20_000)
     starts = store.shard_frame_starts

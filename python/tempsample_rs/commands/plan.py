@@ -49,9 +49,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="K",
         help="with --store: the cache a ShardLocal(window=K) order needs (working set)",
     )
-    p.add_argument(
-        "--block-frames", type=int, help="with --locality: ShardLocal's block_frames"
-    )
+    p.add_argument("--block-frames", type=int, help="with --locality: ShardLocal's block_frames")
     p.set_defaults(func=run)
 
 
