@@ -14,6 +14,9 @@ VECTOR_KERNELS: bool
 
 _ArrayLike = Union[npt.ArrayLike, Sequence[float], Sequence[int]]
 
+def crc32c(data: Any) -> int:
+    """CRC32C (Castagnoli) of a C-contiguous bytes-like object."""
+
 @final
 class Schedule:
     @staticmethod
@@ -69,6 +72,24 @@ class TaskMixture:
     def __reduce__(self) -> Tuple[Any, Tuple[Any, ...]]: ...
 
 @final
+class ShardLocal:
+    def __new__(
+        cls,
+        window: int,
+        block_frames: Optional[int] = None,
+        shard_starts: Optional[_ArrayLike] = None,
+    ) -> ShardLocal: ...
+    @property
+    def window(self) -> int: ...
+    @property
+    def block_frames(self) -> Optional[int]: ...
+    @property
+    def shard_starts(self) -> Optional[np.ndarray]: ...
+    def with_shard_starts(self, shard_starts: _ArrayLike) -> ShardLocal: ...
+    def __eq__(self, other: object, /) -> bool: ...
+    def __reduce__(self) -> Tuple[Any, Tuple[Any, ...]]: ...
+
+@final
 class IndexSampler:
     def __new__(
         cls,
@@ -80,7 +101,12 @@ class IndexSampler:
         replacement: bool = False,
         segment_size: Optional[int] = None,
         num_tasks: Optional[int] = None,
+        locality: Optional[ShardLocal] = None,
     ) -> IndexSampler: ...
+    @property
+    def locality(self) -> Optional[ShardLocal]: ...
+    def working_set_bytes(self, store: Any, windows: int = 2) -> int: ...
+    def task_working_set_bytes(self, store: Any, windows: int = 2) -> np.ndarray: ...
     def sample(
         self, start: int, count: int, out: Optional[Dict[str, np.ndarray]] = None
     ) -> Dict[str, np.ndarray]: ...
