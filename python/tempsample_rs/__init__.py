@@ -13,6 +13,7 @@ from tempsample_rs._core import (
     __version__,
     rank_slice,
 )
+from tempsample_rs.assemble import assemble_stores
 from tempsample_rs.errors import *  # noqa: F401,F403
 from tempsample_rs.errors import __all__ as _error_names
 from tempsample_rs.mixtures import task_sizes
@@ -29,6 +30,7 @@ __all__ = [
     "StoreWriter",
     "TaskMixture",
     "__version__",
+    "assemble_stores",
     "compute_stats",
     "normalize_arrays",
     "unnormalize",

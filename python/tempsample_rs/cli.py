@@ -14,7 +14,18 @@ from typing import List, Optional
 from tempsample_rs.commands import optional_modules
 
 # Order shown in --help.
-COMMANDS = ["demo", "plan", "inspect", "verify", "bench", "ingest", "sim", "experiment", "remix"]
+COMMANDS = [
+    "demo",
+    "plan",
+    "inspect",
+    "verify",
+    "bench",
+    "ingest",
+    "assemble",
+    "sim",
+    "experiment",
+    "remix",
+]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -59,6 +59,7 @@ __all__ = [
     "SourceEpisode",
     "SourceReader",
     "add_common_arguments",
+    "add_parallel_arguments",
     "dataset_sizes",
     "ingest_sources",
     "mixture_over_sources",
@@ -343,6 +344,10 @@ def ingest_sources(
                     "metadata": dict(reader.metadata),
                 }
             )
+            # A unit of a parallel ingest (tempsample_rs.ingest.parts): assemble joins the
+            # units of one source back into one row.
+            if getattr(reader, "unit", None) is not None:
+                source_rows[-1]["unit"] = dict(reader.unit)
         num_episodes, num_frames = writer.num_episodes, writer.num_frames
     from tempsample_rs.store import Store
 
@@ -607,6 +612,33 @@ def add_common_arguments(p: argparse.ArgumentParser, fmt: str) -> None:
     p.add_argument("--no-fsync", action="store_true", help="skip fsync (scratch data only)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
+    add_parallel_arguments(p)
+
+
+def add_parallel_arguments(p: argparse.ArgumentParser) -> None:
+    """``--workers`` and the options of a parallel ingest (tempsample_rs.ingest.parts)."""
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        metavar="N",
+        help="ingest the sources' units (TFRecord, data or MCAP files) into parts with N "
+        "processes, then assemble them; the store is the same for every N",
+    )
+    p.add_argument(
+        "--unit-mib",
+        type=float,
+        default=64,
+        help="with --workers: least source MiB per unit (consecutive files are grouped)",
+    )
+    p.add_argument(
+        "--parts-dir",
+        default=None,
+        help="with --workers: where the parts go (default: <out>.parts); a rerun resumes there",
+    )
+    p.add_argument(
+        "--keep-parts", action="store_true", help="with --workers: keep the parts afterwards"
+    )
 
 
 def _split_source(spec: str) -> Tuple[Optional[str], str]:
@@ -652,9 +684,7 @@ def run_cli(
         features: Union[None, str, List[str]] = args.features
     else:
         features = [f.strip() for f in args.features.split(",") if f.strip()]
-    report = ingest_sources(
-        readers,
-        args.out,
+    options: Dict[str, Any] = dict(
         features=features,
         namespace=not args.no_namespace,
         shard_bytes=int(args.shard_mib) << 20,
@@ -663,6 +693,20 @@ def run_cli(
         fsync=not args.no_fsync,
         progress=not args.no_progress,
     )
+    if getattr(args, "workers", None) is not None:
+        from tempsample_rs.ingest.parts import ingest_parallel
+
+        report = ingest_parallel(
+            readers,
+            args.out,
+            workers=args.workers,
+            unit_bytes=max(1, int(args.unit_mib * 2**20)),
+            parts_dir=args.parts_dir,
+            keep_parts=args.keep_parts,
+            **options,
+        )
+    else:
+        report = ingest_sources(readers, args.out, **options)
     if args.json:
         print(
             json.dumps(

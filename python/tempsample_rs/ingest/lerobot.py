@@ -31,10 +31,11 @@ Example::
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import math
 from pathlib import Path
-from typing import Any, Dict, Iterator, List, Optional, Tuple
+from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -280,6 +281,7 @@ class LeRobotReader:
             "tasks": {str(k): v for k, v in sorted(self.tasks.items())},
             "multi_task_episodes": [],
         }
+        self.unit: Optional[Dict[str, Any]] = None  # set on a unit reader (unit_reader)
 
     # -- metadata --------------------------------------------------------------------------
 
@@ -524,6 +526,47 @@ class LeRobotReader:
         if isinstance(listed, str) and listed:
             return listed
         return self._default_task
+
+    # -- units of a parallel ingest (tempsample_rs.ingest.parts) ---------------------------
+
+    def _runs(self) -> List[Tuple[Path, List[int]]]:
+        """Runs of consecutive episodes (positions in ``_episodes``) that share a data file."""
+        runs: List[Tuple[Path, List[int]]] = []
+        for i, row in enumerate(self._episodes):
+            path = self._data_path(row)
+            if runs and runs[-1][0] == path:
+                runs[-1][1].append(i)
+            else:
+                runs.append((path, [i]))
+        return runs
+
+    def units(self) -> List[Tuple[str, int]]:
+        """The data files (v2: one per episode; v3: many episodes each) in episode order,
+        with their sizes in bytes."""
+        out = []
+        for path, _ in self._runs():
+            try:
+                out.append((str(path.relative_to(self.path)), path.stat().st_size))
+            except OSError as exc:
+                raise IngestError(f"{path}: data file not readable: {exc.strerror}") from None
+        return out
+
+    def unit_reader(self, items: Sequence[int], index: int, count: int) -> LeRobotReader:
+        """A copy reading only the data files ``items`` (positions in :meth:`units`), which
+        form unit ``index`` of ``count``; episodes keep their ``episode_index``."""
+        runs = self._runs()
+        out = copy.copy(self)
+        out._episodes = [self._episodes[e] for i in items for e in runs[i][1]]
+        out.num_episodes = len(out._episodes)
+        out.metadata = copy.deepcopy(self.metadata)
+        out.unit = {
+            "index": int(index),
+            "count": int(count),
+            "keys": [str(runs[i][0].relative_to(self.path)) for i in items],
+            "numbering": "source",
+            "additive": ["multi_task_episodes"],
+        }
+        return out
 
     def __repr__(self) -> str:
         return (

@@ -807,10 +807,33 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--strict", action="store_true", help="stop at the first unreadable file")
     p.add_argument("--overwrite", action="store_true", help="replace an existing store at --out")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    from tempsample_rs.ingest.combine import add_parallel_arguments
+
+    add_parallel_arguments(p)
     p.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
+    if getattr(args, "workers", None) is not None:
+        from tempsample_rs.ingest.parts import ingest_mcap_parallel
+
+        summary = ingest_mcap_parallel(
+            args.inputs,
+            args.out,
+            args.config,
+            workers=args.workers,
+            unit_bytes=max(1, int(args.unit_mib * 2**20)),
+            parts_dir=args.parts_dir,
+            keep_parts=args.keep_parts,
+            hz=args.hz,
+            max_gap=args.max_gap,
+            task=args.task,
+            strict=args.strict,
+            overwrite=args.overwrite,
+            progress=not args.quiet,
+        )
+        print(summary.format())
+        return 0
     summary = ingest_mcap(
         args.inputs,
         args.out,

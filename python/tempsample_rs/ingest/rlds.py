@@ -34,11 +34,12 @@ Example::
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import math
 import re
 from pathlib import Path
-from typing import Any, Dict, Iterator, List, Optional, Tuple
+from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -157,6 +158,8 @@ class RLDSReader:
         self._verify_crc = verify_crc
         self._max = max_episodes
         self._files = self._find_files(split)
+        self._first_episode = 0  # record number of the first file's first record
+        self.unit: Optional[Dict[str, Any]] = None  # set on a unit reader (unit_reader)
         self.skipped: Dict[str, str] = {}
         features_path = self.path / "features.json"
         self._leaves: List[_Leaf] = []
@@ -487,7 +490,7 @@ class RLDSReader:
 
     def episodes(self) -> Iterator[SourceEpisode]:
         """Yields the episodes, shard by shard, record by record."""
-        episode = 0
+        episode = self._first_episode
         for path, expected in self._files:
             count = 0
             for data in read_records(path, verify_crc=self._verify_crc):
@@ -521,6 +524,65 @@ class RLDSReader:
                     f"{path}: {count} records, but dataset_info.json lists {expected} for this "
                     "shard (field splits.shardLengths)"
                 )
+
+    # -- units of a parallel ingest (tempsample_rs.ingest.parts) ---------------------------
+
+    def units(self) -> List[Tuple[str, int]]:
+        """The TFRecord files this reader reads, in order, with their sizes in bytes."""
+        out = []
+        for path, _ in self._unit_files():
+            try:
+                out.append((path.name, path.stat().st_size))
+            except OSError as exc:
+                raise IngestError(f"{path}: cannot stat: {exc.strerror}") from None
+        return out
+
+    def _unit_files(self) -> List[Tuple[Path, Optional[int]]]:
+        if self._max is None:
+            return list(self._files)
+        # With a limit, the files that hold the first max_episodes records: this needs the
+        # per-file record counts of dataset_info.json.
+        out, total = [], 0
+        for path, n in self._files:
+            if total >= self._max:
+                break
+            if n is None:
+                raise IngestError(
+                    f"{self.path}: --max-episodes with --workers needs the record count of "
+                    f"every file (dataset_info.json splits.shardLengths); {path.name} has none"
+                )
+            out.append((path, n))
+            total += n
+        return out
+
+    def unit_reader(self, items: Sequence[int], index: int, count: int) -> RLDSReader:
+        """A copy reading only the files ``items`` (positions in :meth:`units`), which form
+        unit ``index`` of ``count``. Source episode numbers continue the whole dataset's when
+        every earlier file's record count is known, else they count from 0 in the unit
+        (``unit["numbering"] == "local"``; assemble renumbers them)."""
+        files = self._unit_files()
+        out = copy.copy(self)
+        out._files = [files[i] for i in items]
+        out.metadata = copy.deepcopy(self.metadata)
+        before = [n for _, n in files[: min(items)]] if items else []
+        known = all(n is not None for n in before)
+        out._first_episode = sum(n for n in before if n is not None) if known else 0
+        if self._max is not None:
+            out.num_episodes = max(
+                0, min(self._max - out._first_episode, sum(n or 0 for _, n in out._files))
+            )
+        elif all(n is not None for _, n in out._files):
+            out.num_episodes = sum(n or 0 for _, n in out._files)
+        else:
+            out.num_episodes = None
+        out.unit = {
+            "index": int(index),
+            "count": int(count),
+            "keys": [files[i][0].name for i in items],
+            "numbering": "source" if known else "local",
+            "additive": ["instruction_varies_episodes"],
+        }
+        return out
 
     def __repr__(self) -> str:
         return (
