@@ -147,8 +147,8 @@ def ingest_unit(
             log=_silent,
         )
     except IngestError:
-        if counted.yielded == 0 and not (Path(part) / "manifest.json").exists():
-            return None
+        if counted.exhausted and counted.yielded == 0:
+            return None  # the unit holds no episode (an empty TFRecord file)
         raise
     return {"episodes": report.num_episodes, "frames": report.num_frames}
 
@@ -159,6 +159,7 @@ class _Counting:
     def __init__(self, reader: Any) -> None:
         self._reader = reader
         self.yielded = 0
+        self.exhausted = False  # the source's iterator ended without an error
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._reader, name)
@@ -167,6 +168,7 @@ class _Counting:
         for ep in self._reader.episodes():
             self.yielded += 1
             yield ep
+        self.exhausted = True
 
 
 def default_parts_dir(out: PathLike) -> Path:
@@ -241,12 +243,18 @@ def _run_pool(
     on_done: Callable[[int, Any], None],
 ) -> None:
     """Runs ``fn(*args, **kwargs)`` of each job: in this process for one worker, else in a
-    pool of ``workers`` spawned processes (the core's threads make fork unsafe)."""
+    pool of ``workers`` processes forked from a fresh single-threaded server process
+    (``forkserver``: forking this process is unsafe once the core's threads run; the server
+    outlives the pool, so later pools start in milliseconds), or spawned where there is none."""
     if workers == 1 or len(jobs) <= 1:
         for k, fn, args, kwargs in jobs:
             on_done(k, fn(*args, **kwargs))
         return
-    ctx = multiprocessing.get_context("spawn")
+    if "forkserver" in multiprocessing.get_all_start_methods():
+        ctx = multiprocessing.get_context("forkserver")
+        ctx.set_forkserver_preload(["tempsample_rs.ingest.parts", "tempsample_rs.ingest.combine"])
+    else:  # pragma: no cover - not Linux/macOS
+        ctx = multiprocessing.get_context("spawn")
     with concurrent.futures.ProcessPoolExecutor(min(workers, len(jobs)), mp_context=ctx) as pool:
         futures = {pool.submit(fn, *args, **kwargs): k for k, fn, args, kwargs in jobs}
         try:
