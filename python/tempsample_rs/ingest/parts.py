@@ -44,6 +44,7 @@ __all__ = [
     "ingest_parallel",
     "ingest_unit",
     "plan_units",
+    "resolve_schema",
 ]
 
 #: Default least source bytes of one unit.
@@ -109,6 +110,16 @@ def plan_units(readers: Sequence[Any], unit_bytes: int = DEFAULT_UNIT_BYTES) -> 
                 )
             )
     return out
+
+
+def resolve_schema(
+    readers: Sequence[Any], features: Union[None, str, Sequence[str]] = None
+) -> Dict[str, Dict[str, Any]]:
+    """The store schema of ``readers`` under ``features`` (as ``ingest_sources`` resolves it):
+    plan it once, then pass ``list(schema)`` to every :func:`ingest_unit`."""
+    from tempsample_rs.ingest.combine import _resolve_features
+
+    return _resolve_features(readers, features)
 
 
 def _silent(msg: str) -> None:
@@ -302,7 +313,7 @@ def ingest_parallel(
             parts are kept; running it again resumes).
     """
     from tempsample_rs.assemble import assemble_stores
-    from tempsample_rs.ingest.combine import IngestReport, _resolve_features, _tqdm, read_sources
+    from tempsample_rs.ingest.combine import IngestReport, _tqdm, read_sources
 
     if not isinstance(workers, int) or workers < 1:
         raise InvalidArgumentError(f"workers must be an int >= 1, got {workers!r}")
@@ -321,7 +332,7 @@ def ingest_parallel(
 
     out = Path(out)
     _check_out(out, overwrite)
-    schema = _resolve_features(readers, features)
+    schema = resolve_schema(readers, features)
     for r in readers:
         for feat, why in r.skipped.items():
             log(f"{r.name}: skipping feature {feat!r}: {why}")
