@@ -80,12 +80,18 @@ def main(argv: Optional[List[str]] = None) -> int:
     if parts_dir.exists():
         shutil.rmtree(parts_dir)
     parts_dir.mkdir(parents=True)
-    options = {"features": list(schema), "namespace": True}
+    why = P.dropped_reasons(readers, schema, features)
     # Each reader is put into the object store once, not once per unit.
     refs = [ray.put(r) for r in readers]
     paths = [str(parts_dir / f"part-{k:06d}") for k in range(len(units))]
     futures = [
-        ingest_unit_task.remote(refs[u.source], u, paths[k], options) for k, u in enumerate(units)
+        ingest_unit_task.remote(
+            refs[u.source],
+            u,
+            paths[k],
+            {"features": list(schema), "namespace": True, "dropped_why": why[u.source]},
+        )
+        for k, u in enumerate(units)
     ]
     results = ray.get(futures)
     t_parts = time.perf_counter() - t0

@@ -283,3 +283,17 @@ def test_mcap_parts_equal_single_process(mcap_demos, tmp_path, capsys):
         assert len(st.manifest["shards"]) == 3  # a part per readable file
         tables.add(_table(st))
     assert len(tables) == 1
+
+
+def test_features_subset_and_sidecar_reasons(tmp_path):
+    src = make_rlds(tmp_path / "bridge", shards=RLDS_SHARDS)
+    for features in (["action", "reward"], "all"):
+        kw = dict(features=features, progress=False)
+        combine.ingest_sources([RLDSReader(src)], tmp_path / "single", overwrite=True, **kw)
+        ingest_parallel(
+            [RLDSReader(src)], tmp_path / "par", workers=1, unit_bytes=1, overwrite=True, **kw
+        )
+        a, b = ts.Store.open(tmp_path / "single"), ts.Store.open(tmp_path / "par")
+        assert_same_store(a, b)
+        assert_same_sidecars(a, b)
+    assert list(ts.Store.open(tmp_path / "single").features) != ["action", "reward"]

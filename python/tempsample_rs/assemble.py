@@ -298,6 +298,7 @@ def _merge_sidecars(
     task_names: List[str],
     episode_base: List[int],
     frame_base: List[int],
+    episode_tasks: np.ndarray,
 ) -> Optional[Tuple[Dict[str, Any], np.ndarray]]:
     """The merged ``sources.json`` and ``source_episodes``; ``None`` if no part has sidecars
     and none was given a name."""
@@ -362,6 +363,8 @@ def _merge_sidecars(
                 continue
             if unit is not None:
                 open_units[key] = [len(rows), count, int(unit["index"])]
+                if "dropped_why" in unit:
+                    row["dropped_why"] = dict(unit["dropped_why"])
             row["episodes"] = [episode_base[pi] + int(x) for x in row["episodes"]]
             row["frames"] = [frame_base[pi] + int(x) for x in row["frames"]]
             row["metadata"] = json.loads(json.dumps(row.get("metadata", {})))
@@ -382,9 +385,11 @@ def _merge_sidecars(
     for r in rows:
         r["num_episodes"] = int(r["episodes"][1] - r["episodes"][0])
         r["num_frames"] = int(r["frames"][1] - r["frames"][0])
-        r["tasks"] = []
-    for t, si in enumerate(task_dataset):
-        rows[si]["tasks"].append(t)
+    # A source's tasks are those its episodes have (without namespaces sources may share one;
+    # task_dataset names its first owner), as ingest_sources lists them.
+    source_of = np.concatenate(pairs)[:, 0] if pairs else np.zeros(0, np.int64)
+    for si, r in enumerate(rows):
+        r["tasks"] = sorted({int(t) for t in episode_tasks[source_of == si]})
     from tempsample_rs.ingest.combine import _SIDECAR_FORMAT, _SIDECAR_VERSION
 
     sidecar = {
@@ -707,7 +712,7 @@ def assemble_stores(
         n_frames += int(t["length"].sum())
     table = np.concatenate(tables) if tables else np.zeros(0, _TABLE_DTYPE)
     stats = _merge_stats(opened, schema, task_names, notes)
-    sidecars = _merge_sidecars(opened, task_names, episode_base, frame_base)
+    sidecars = _merge_sidecars(opened, task_names, episode_base, frame_base, table["task"])
 
     claim = _Claim(root, overwrite, fsync)
     linked = copied = copied_bytes = 0

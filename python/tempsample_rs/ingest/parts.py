@@ -40,6 +40,7 @@ __all__ = [
     "DEFAULT_UNIT_BYTES",
     "Unit",
     "default_parts_dir",
+    "dropped_reasons",
     "ingest_mcap_parallel",
     "ingest_parallel",
     "ingest_unit",
@@ -122,6 +123,18 @@ def resolve_schema(
     return _resolve_features(readers, features)
 
 
+def dropped_reasons(
+    readers: Sequence[Any], schema: Mapping[str, Any], features: Union[None, str, Sequence[str]]
+) -> List[Dict[str, str]]:
+    """Per reader: why each of its features outside ``schema`` is not in the store."""
+    from tempsample_rs.ingest.combine import _dropped_reason
+
+    return [
+        {f: _dropped_reason(f, r, readers, features) for f in r.features if f not in schema}
+        for r in readers
+    ]
+
+
 def _silent(msg: str) -> None:
     pass
 
@@ -136,13 +149,18 @@ def ingest_unit(
     shard_bytes: Optional[int] = None,
     allow_nan: bool = False,
     fsync: bool = True,
+    dropped_why: Optional[Mapping[str, str]] = None,
 ) -> Optional[Dict[str, Any]]:
     """Ingests ``unit`` of ``reader`` (the whole source's reader) into the part store
     ``part`` (replacing whatever is there). Returns ``{"episodes", "frames"}``, or ``None``
-    when the unit holds no episode (no part is written then)."""
+    when the unit holds no episode (no part is written then). ``dropped_why``: why the
+    features of ``reader`` outside ``features`` were dropped, in the whole ingest's terms
+    (:func:`dropped_reasons`), for ``sources.json``."""
     from tempsample_rs.ingest.combine import ingest_sources
 
     sub = reader.unit_reader(unit.items, unit.index, unit.count)
+    if dropped_why is not None:
+        sub.unit["dropped_why"] = dict(dropped_why)
     counted = _Counting(sub)
     try:
         report = ingest_sources(
@@ -337,6 +355,7 @@ def ingest_parallel(
         for feat, why in r.skipped.items():
             log(f"{r.name}: skipping feature {feat!r}: {why}")
     units = plan_units(readers, unit_bytes)
+    why = dropped_reasons(readers, schema, features)
     plan = {
         "format": "tempsample-ingest-plan",
         "version": 1,
@@ -364,6 +383,7 @@ def ingest_parallel(
             "shard_bytes": shard_bytes,
             "allow_nan": allow_nan,
             "fsync": fsync,
+            "dropped_why": why[u.source],
         }
         jobs.append((k, ingest_unit, (readers[u.source], u, pdir.part(k)), kwargs))
     if results:
