@@ -297,3 +297,26 @@ def test_features_subset_and_sidecar_reasons(tmp_path):
         assert_same_store(a, b)
         assert_same_sidecars(a, b)
     assert list(ts.Store.open(tmp_path / "single").features) != ["action", "reward"]
+
+
+def test_job_array_slices_then_assemble(tmp_path, capsys):
+    """Three 'machines' each ingest their slice of the units into a shared parts directory;
+    one assemble builds the store a single process writes."""
+    src = tmp_path / "koch"
+    make_lerobot(src, "v2.1", LR_EPISODES)
+    out, parts = tmp_path / "out", tmp_path / "shared" / "parts"
+    common = ["--parts-dir", str(parts), "--unit-mib", "0.0000001"]
+    _ingest_cli("lerobot", [str(src)], out, *common, "--slice", "1/3")
+    assert not out.exists()
+    rc = cli_main(["assemble", "--parts-dir", str(parts), "--out", str(out), "--no-progress"])
+    assert rc == 1 and "3 of 5 units are not done yet (units 0, 2, 3)" in capsys.readouterr().err
+    for i in (0, 2):
+        _ingest_cli("lerobot", [str(src)], out, *common, "--slice", f"{i}/3")
+    rc = cli_main(["assemble", "--parts-dir", str(parts), "--out", str(out), "--no-progress"])
+    assert rc == 0
+    combine.ingest_sources([LeRobotReader(src)], tmp_path / "single", progress=False)
+    a, b = ts.Store.open(tmp_path / "single"), ts.Store.open(out)
+    assert_same_store(a, b)
+    assert_same_sidecars(a, b)
+    assert cli_main(["ingest", "lerobot", str(src), "--out", str(out), "--slice", "3/3"]) == 1
+    assert "--slice '3/3'" in capsys.readouterr().err

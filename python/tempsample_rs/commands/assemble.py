@@ -11,7 +11,22 @@ from typing import Any, List, Optional
 def run(args: argparse.Namespace) -> int:
     """Assembles ``args.parts`` into ``args.out``; prints the report; returns 0."""
     from tempsample_rs.assemble import assemble_stores
+    from tempsample_rs.errors import InvalidArgumentError
 
+    if (args.parts_dir is None) == (not args.parts):
+        raise InvalidArgumentError("give either PART... or --parts-dir DIR, not both or neither")
+    if args.parts_dir is not None:
+        from tempsample_rs.ingest.parts import assemble_parts
+
+        report = assemble_parts(
+            args.parts_dir,
+            args.out,
+            overwrite=args.overwrite,
+            fsync=not args.no_fsync,
+            progress=not args.no_progress,
+        )
+        print(report.summary())
+        return 0
     paths: List[str] = []
     names: List[Optional[str]] = []
     for spec in args.parts:
@@ -52,12 +67,18 @@ def add_parser(subparsers: Any) -> None:
     )
     p.add_argument(
         "parts",
-        nargs="+",
+        nargs="*",
         metavar="[NAME=]PART",
         help="store directories, in order; NAME= namespaces the tasks of a part without "
         "sources.json as '<NAME>/<task>'",
     )
     p.add_argument("--out", required=True, help="store directory to create")
+    p.add_argument(
+        "--parts-dir",
+        default=None,
+        help="instead of PART...: every part of a sliced ingest (tempsample ingest ... --slice "
+        "I/N), in unit order, once all slices are done",
+    )
     p.add_argument(
         "--features",
         default="all",

@@ -60,6 +60,7 @@ __all__ = [
     "SourceReader",
     "add_common_arguments",
     "add_parallel_arguments",
+    "parse_slice",
     "dataset_sizes",
     "ingest_sources",
     "mixture_over_sources",
@@ -664,6 +665,28 @@ def add_parallel_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--keep-parts", action="store_true", help="with --workers: keep the parts afterwards"
     )
+    p.add_argument(
+        "--slice",
+        default=None,
+        metavar="I/N",
+        help="job arrays: ingest only units k with k %% N == I into --parts-dir (shared "
+        "storage) and stop; run 'tempsample assemble --parts-dir DIR --out OUT' once every "
+        "slice is done",
+    )
+
+
+def parse_slice(spec: Optional[str]) -> Optional[Tuple[int, int]]:
+    """``"I/N"`` (``--slice``) as ``(I, N)``."""
+    if spec is None:
+        return None
+    i, sep, n = spec.partition("/")
+    try:
+        out = (int(i), int(n))
+    except ValueError:
+        out = (-1, 0)
+    if not sep or out[1] < 1 or not 0 <= out[0] < out[1]:
+        raise IngestError(f"--slice {spec!r}: expected I/N with 0 <= I < N, e.g. 0/8")
+    return out
 
 
 def _split_source(spec: str) -> Tuple[Optional[str], str]:
@@ -718,18 +741,22 @@ def run_cli(
         fsync=not args.no_fsync,
         progress=not args.no_progress,
     )
-    if getattr(args, "workers", None) is not None:
+    unit_slice = parse_slice(getattr(args, "slice", None))
+    if getattr(args, "workers", None) is not None or unit_slice is not None:
         from tempsample_rs.ingest.parts import ingest_parallel
 
         report = ingest_parallel(
             readers,
             args.out,
-            workers=args.workers,
+            workers=args.workers or 1,
             unit_bytes=max(1, int(args.unit_mib * 2**20)),
             parts_dir=args.parts_dir,
             keep_parts=args.keep_parts,
+            unit_slice=unit_slice,
             **options,
         )
+        if report is None:  # one slice of a job array: no store yet
+            return 0
     else:
         report = ingest_sources(readers, args.out, **options)
     if args.json:

@@ -814,14 +814,18 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    if getattr(args, "workers", None) is not None:
+    from tempsample_rs.ingest.combine import parse_slice
+
+    unit_slice = parse_slice(getattr(args, "slice", None))
+    if getattr(args, "workers", None) is not None or unit_slice is not None:
         from tempsample_rs.ingest.parts import ingest_mcap_parallel
 
         summary = ingest_mcap_parallel(
             args.inputs,
             args.out,
             args.config,
-            workers=args.workers,
+            workers=args.workers or 1,
+            unit_slice=unit_slice,
             unit_bytes=max(1, int(args.unit_mib * 2**20)),
             parts_dir=args.parts_dir,
             keep_parts=args.keep_parts,
@@ -832,7 +836,8 @@ def _run(args: argparse.Namespace) -> int:
             overwrite=args.overwrite,
             progress=not args.quiet,
         )
-        print(summary.format())
+        if summary is not None:  # None: one slice of a job array, no store yet
+            print(summary.format())
         return 0
     summary = ingest_mcap(
         args.inputs,

@@ -39,6 +39,7 @@ from tempsample_rs.errors import IngestError, InvalidArgumentError
 __all__ = [
     "DEFAULT_UNIT_BYTES",
     "Unit",
+    "assemble_parts",
     "default_parts_dir",
     "dropped_reasons",
     "ingest_mcap_parallel",
@@ -318,6 +319,7 @@ def ingest_parallel(
     fsync: bool = True,
     progress: bool = True,
     log: Optional[Callable[[str], None]] = None,
+    unit_slice: Optional[Tuple[int, int]] = None,
 ) -> Any:
     """:func:`~tempsample_rs.ingest.combine.ingest_sources` in parallel: every reader's units
     ingested into parts by ``workers`` processes, then assembled into ``out``.
@@ -326,15 +328,20 @@ def ingest_parallel(
     bytes of one unit), ``parts_dir`` (default ``<out>.parts``) and ``keep_parts``. Returns
     an :class:`~tempsample_rs.ingest.combine.IngestReport`.
 
+    ``unit_slice=(i, n)`` ingests only the units ``k`` with ``k % n == i`` and returns
+    ``None`` without assembling: machine ``i`` of a job array of ``n`` runs it with the same
+    arguments and a shared ``parts_dir``; :func:`assemble_parts` (``tempsample assemble
+    --parts-dir``) then builds the store once every slice is done.
+
     Raises:
         IngestError: bad input (as ``ingest_sources``), or a worker that died (the finished
             parts are kept; running it again resumes).
     """
-    from tempsample_rs.assemble import assemble_stores
     from tempsample_rs.ingest.combine import IngestReport, _tqdm, read_sources
 
     if not isinstance(workers, int) or workers < 1:
         raise InvalidArgumentError(f"workers must be an int >= 1, got {workers!r}")
+    _check_slice(unit_slice)
     if not readers:
         raise InvalidArgumentError("ingest_parallel needs at least one source")
     names = [r.name for r in readers]
@@ -373,6 +380,8 @@ def ingest_parallel(
     results: Dict[int, Optional[Dict[str, Any]]] = {}
     jobs = []
     for k, u in enumerate(units):
+        if unit_slice is not None and k % unit_slice[1] != unit_slice[0]:
+            continue
         done = pdir.done(k)
         if done is not None:
             results[k] = None if done.get("empty") else done
@@ -388,7 +397,9 @@ def ingest_parallel(
         jobs.append((k, ingest_unit, (readers[u.source], u, pdir.part(k)), kwargs))
     if results:
         log(f"resuming: {len(results)} of {len(units)} parts are done in {pdir.root}")
-    bar = _tqdm(progress)(total=len(units), initial=len(results), desc="ingest parts", unit="part")
+    bar = _tqdm(progress)(
+        total=len(results) + len(jobs), initial=len(results), desc="ingest parts", unit="part"
+    )
 
     def on_done(k: int, result: Optional[Dict[str, Any]]) -> None:
         pdir.finish(k, result)
@@ -399,13 +410,14 @@ def ingest_parallel(
         _run_pool(jobs, workers, on_done)
     finally:
         bar.close()
-    for si, r in enumerate(readers):
-        if not any(results[k] is not None for k, u in enumerate(units) if u.source == si):
-            raise IngestError(f"source {r.name!r} ({r.path}) holds no episodes")
-    parts = [pdir.part(k) for k in range(len(units)) if results[k] is not None]
-    # A committed store at `out` was refused above unless overwrite; what is left there is an
-    # earlier run's uncommitted leftovers, which may go.
-    assemble_stores(parts, out, features="all", overwrite=True, fsync=fsync, progress=progress)
+    if unit_slice is not None:
+        log(
+            f"slice {unit_slice[0]}/{unit_slice[1]}: {len(results)} of {len(units)} units are in "
+            f"{pdir.root}; once every slice is done: tempsample assemble --parts-dir "
+            f"{pdir.root} --out {out}"
+        )
+        return None
+    assemble_parts(pdir.root, out, overwrite=overwrite, fsync=fsync, progress=progress)
     if not keep_parts:
         shutil.rmtree(pdir.root)
     from tempsample_rs.store import Store
@@ -420,6 +432,64 @@ def ingest_parallel(
         num_tasks=store.num_tasks,
         features=schema,
         sources=meta["sources"],
+    )
+
+
+def _check_slice(unit_slice: Optional[Tuple[int, int]]) -> None:
+    if unit_slice is None:
+        return
+    i, n = unit_slice
+    if not (isinstance(i, int) and isinstance(n, int) and n >= 1 and 0 <= i < n):
+        raise InvalidArgumentError(f"unit_slice must be (i, n) with 0 <= i < n, got {unit_slice}")
+
+
+def assemble_parts(
+    parts_dir: PathLike,
+    out: PathLike,
+    *,
+    overwrite: bool = False,
+    fsync: bool = True,
+    progress: bool = True,
+) -> Any:
+    """Assembles the finished parts of a parts directory (every slice of a job array done)
+    into ``out``, in unit order; returns the :class:`~tempsample_rs.assemble.AssembleReport`.
+
+    Raises:
+        IngestError: no plan in ``parts_dir``, units not done yet (named), a source without
+            episodes, or a committed store at ``out`` without ``overwrite``.
+    """
+    from tempsample_rs.assemble import assemble_stores
+
+    root = Path(parts_dir)
+    try:
+        plan = json.loads((root / _PLAN_FILE).read_text())
+    except (OSError, ValueError) as exc:
+        raise IngestError(
+            f"{root}: no readable {_PLAN_FILE} (not a parts directory): {exc}"
+        ) from None
+    units = plan.get("units") if "units" in plan else plan.get("mcap")
+    if plan.get("format") != "tempsample-ingest-plan" or not isinstance(units, list):
+        raise IngestError(f"{root / _PLAN_FILE}: not a tempsample ingest plan")
+    pdir = _PartsDir(root, plan)
+    done = [pdir.done(k) for k in range(len(units))]
+    missing = [k for k, d in enumerate(done) if d is None]
+    if missing:
+        raise IngestError(
+            f"{root}: {len(missing)} of {len(units)} units are not done yet (units "
+            f"{', '.join(map(str, missing[:8]))}{', ...' if len(missing) > 8 else ''}); run the "
+            "slices that hold them (the same ingest command with its --slice) first"
+        )
+    for si, src in enumerate(plan.get("sources", [])):
+        if all(done[k].get("empty") for k, u in enumerate(units) if u["source"] == si):
+            raise IngestError(f"source {src['name']!r} ({src['path']}) holds no episodes")
+    parts = [pdir.part(k) for k, d in enumerate(done) if not d.get("empty")]
+    if not parts:
+        raise IngestError(f"{root}: every unit is empty (no episodes to assemble)")
+    _check_out(Path(out), overwrite)
+    # A committed store at `out` was refused above unless overwrite; what is left there is an
+    # earlier run's uncommitted leftovers, which may go.
+    return assemble_stores(
+        parts, out, features="all", overwrite=True, fsync=fsync, progress=progress
     )
 
 
@@ -483,17 +553,18 @@ def ingest_mcap_parallel(
     overwrite: bool = False,
     progress: bool = True,
     shard_bytes: Optional[int] = None,
+    unit_slice: Optional[Tuple[int, int]] = None,
 ) -> Any:
     """:func:`~tempsample_rs.ingest.mcap.ingest_mcap` in parallel: runs of MCAP files (at
     least ``unit_bytes`` each) ingested into parts by ``workers`` processes, then assembled.
 
     The same store as ``ingest_mcap`` for every ``workers``, with one difference: files whose
     per-frame shapes differ from the first readable file *of their unit* are not skipped but
-    make the assemble fail with a ``SchemaError`` naming the feature.
+    make the assemble fail with a ``SchemaError`` naming the feature. ``unit_slice``: as in
+    :func:`ingest_parallel` (returns ``None``; :func:`assemble_parts` finishes).
     """
     import time
 
-    from tempsample_rs.assemble import assemble_stores
     from tempsample_rs.ingest.combine import _tqdm
     from tempsample_rs.ingest.mcap import (
         IngestSummary,
@@ -504,6 +575,7 @@ def ingest_mcap_parallel(
 
     if not isinstance(workers, int) or workers < 1:
         raise InvalidArgumentError(f"workers must be an int >= 1, got {workers!r}")
+    _check_slice(unit_slice)
     t0 = time.perf_counter()
     raw = load_mapping(mapping)
     if hz is not None:
@@ -530,13 +602,17 @@ def ingest_mcap_parallel(
     results: Dict[int, Dict[str, Any]] = {}
     jobs = []
     for k, g in enumerate(groups):
+        if unit_slice is not None and k % unit_slice[1] != unit_slice[0]:
+            continue
         done = pdir.done(k)
         if done is not None:
             results[k] = done
             continue
         args = ([paths[i] for i in g], str(pdir.part(k)), raw, task, strict, shard_bytes)
         jobs.append((k, _mcap_unit, args, {}))
-    bar = _tqdm(progress)(total=len(groups), initial=len(results), desc="ingest parts", unit="part")
+    bar = _tqdm(progress)(
+        total=len(results) + len(jobs), initial=len(results), desc="ingest parts", unit="part"
+    )
 
     def on_done(k: int, result: Dict[str, Any]) -> None:
         pdir.finish(k, result)
@@ -547,6 +623,14 @@ def ingest_mcap_parallel(
         _run_pool(jobs, workers, on_done)
     finally:
         bar.close()
+    if unit_slice is not None:
+        print(
+            f"slice {unit_slice[0]}/{unit_slice[1]}: {len(results)} of {len(groups)} units are "
+            f"in {pdir.root}; once every slice is done: tempsample assemble --parts-dir "
+            f"{pdir.root} --out {out}",
+            file=sys.stderr,
+        )
+        return None
     summary = IngestSummary(store=os.fspath(out), files=len(paths))
     for k in range(len(groups)):
         r = results[k]
@@ -557,11 +641,10 @@ def ingest_mcap_parallel(
         summary.frames += int(r["frames"])
         for t, n in r["tasks"].items():
             summary.tasks[t] = summary.tasks.get(t, 0) + int(n)
-    parts = [pdir.part(k) for k in range(len(groups)) if not results[k].get("empty")]
-    if not parts:
+    if all(results[k].get("empty") for k in range(len(groups))):
         reasons = "; ".join(r for _, r in summary.skipped[:3])
         raise IngestError(f"none of the {len(paths)} MCAP files could be read: {reasons}")
-    assemble_stores(parts, out, features="all", overwrite=True, progress=progress)
+    assemble_parts(pdir.root, out, overwrite=overwrite, progress=progress)
     if not keep_parts:
         shutil.rmtree(pdir.root)
     summary.seconds = time.perf_counter() - t0
