@@ -314,6 +314,7 @@ def _merge_sidecars(
     for pi, p in enumerate(parts):
         n_ep = len(p.table)
         if p.sources is None:
+            namespaced = namespaced and p.namespace is not None
             src_rows = [
                 {
                     "name": p.label,
@@ -689,7 +690,7 @@ def assemble_stores(
     shard_entries: List[Tuple[_Part, Dict[str, Any], bool]] = []
     episode_base, frame_base = [], []
     n_ep = n_frames = 0
-    for p in opened:
+    for pi, p in enumerate(opened):
         episode_base.append(n_ep)
         frame_base.append(n_frames)
         remap = np.zeros(len(p.manifest["tasks"]), dtype=np.uint32)
@@ -706,7 +707,7 @@ def assemble_stores(
         t["task"] = remap[t["task"]]
         t["shard"] += len(shard_entries)
         tables.append(t)
-        subset = bool(dropped.get(opened.index(p)))
+        subset = pi in dropped
         shard_entries += [(p, dict(s), subset) for s in p.manifest["shards"]]
         n_ep += len(t)
         n_frames += int(t["length"].sum())
