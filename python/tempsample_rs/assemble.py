@@ -71,7 +71,7 @@ _EPISODES = "episodes.bin"
 _STATS = "stats.json"
 _LOCK = ".tempsample-writer.lock"
 _SHARDS = "shards"
-_TABLE_MAGIC = b"TSEPISOD"
+_TABLE_MAGIC = b"TSEPISOD"  # episodes.bin: this header, then _TABLE_DTYPE rows
 _TABLE_DTYPE = np.dtype([("task", "<u4"), ("shard", "<u4"), ("offset", "<u8"), ("length", "<u8")])
 _MOMENT_KEYS = ("count", "mean", "std", "min", "max")
 _COPY_CHUNK = 8 << 20
@@ -146,12 +146,21 @@ def _open_part(path: PathLike, namespace: Optional[str]) -> _Part:
             "reference shards outside its directory). Assemble the parts where they were "
             "written and upload the result, or download the parts first (docs/remote.md)"
         )
-    store = Store.open(path)
+    # Lazily: no shard is opened here (the new store's Store.open checks every shard).
+    store = Store.open(path, lazy_shards=True)
     root = Path(store.path)
-    table_raw = (root / _EPISODES).read_bytes()
-    if table_raw[:8] != _TABLE_MAGIC or len(table_raw) != 24 + 24 * store.num_episodes:
-        raise StoreCorruptError(f"{root / _EPISODES}: not the episode table Store.open checked")
-    table = np.frombuffer(table_raw, dtype=_TABLE_DTYPE, offset=24).copy()
+    table = np.zeros(store.num_episodes, dtype=_TABLE_DTYPE)
+    shards = store.episode_shards
+    table["task"] = store.episode_tasks
+    table["shard"] = shards
+    table["length"] = store.episode_lengths
+    if len(table):
+        # Episodes tile the shards in order: an episode's row in its shard is its start minus
+        # the start of the shard's first episode.
+        _, first = np.unique(shards, return_index=True)
+        shard_start = np.zeros(int(shards.max()) + 1, dtype=np.int64)
+        shard_start[shards[first]] = store.episode_starts[first]
+        table["offset"] = store.episode_starts - shard_start[shards]
     sources = combine.read_sources(store)
     source_episodes = None
     if sources is not None:
