@@ -17,8 +17,10 @@ Sections:
   for shards 64x larger; the goal is < 5 s, and the same time for both (no shard bytes are
   read or copied: they are hard-links).
 
-Each timing is the best of ``--repeat`` runs. On a machine shared with other jobs the numbers
-are noisy: the load average is printed with them.
+Each timing is the best of ``--repeat`` runs, with the CPU time of that run (this process and
+its worker processes). On a machine shared with other jobs the wall times are noisy and the
+worker speed-up is meaningless when the cores are busy: the load average is printed with them.
+The CPU times (MB per CPU-second) are what a core does, busy machine or not.
 """
 
 from __future__ import annotations
@@ -27,12 +29,13 @@ import argparse
 import json
 import os
 import platform
+import resource
 import shutil
 import struct
 import sys
 import time
 from pathlib import Path
-from typing import Callable, Dict, List
+from typing import Callable, Dict, List, Tuple
 
 import numpy as np
 from tempsample_rs.assemble import assemble_stores
@@ -121,13 +124,25 @@ def make_rlds(root: Path, mib: float, files: int = 16, steps: int = 100) -> int:
     return frames
 
 
-def best(fn: Callable[[], None], repeat: int) -> float:
-    times = []
+_WORKER_CPU = [0.0]  # CPU seconds the worker processes reported (ingest_unit results)
+
+
+def cpu_seconds() -> float:
+    """CPU time of this process plus what the worker processes reported (they are children
+    of multiprocessing's fork server, so the rusage of this process does not see them)."""
+    me = resource.getrusage(resource.RUSAGE_SELF)
+    return me.ru_utime + me.ru_stime + _WORKER_CPU[0]
+
+
+def best(fn: Callable[[], None], repeat: int) -> Tuple[float, float]:
+    """(best wall time, CPU time of that run) over ``repeat`` runs. The CPU time does not
+    depend on how busy the machine is; the wall time does."""
+    runs = []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        c0, t0 = cpu_seconds(), time.perf_counter()
         fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
+        runs.append((time.perf_counter() - t0, cpu_seconds() - c0))
+    return min(runs)
 
 
 def bench_ingest(work: Path, mib: float, repeat: int, verify_crc: bool) -> None:
@@ -144,15 +159,22 @@ def bench_ingest(work: Path, mib: float, repeat: int, verify_crc: bool) -> None:
 
     def parallel(n: int) -> Callable[[], None]:
         def run() -> None:
+            parts = work / "parts"
             ingest_parallel(
                 [reader()],
                 out,
                 workers=n,
                 unit_bytes=1,
+                parts_dir=parts,
+                keep_parts=True,
                 overwrite=True,
                 progress=False,
                 log=lambda m: None,
             )
+            if n > 1:  # with 1 worker the units ran in this process
+                for note in parts.glob("part-*.json"):
+                    _WORKER_CPU[0] += json.loads(note.read_text()).get("cpu_seconds", 0.0)
+            shutil.rmtree(parts)
 
         return run
 
@@ -166,11 +188,12 @@ def bench_ingest(work: Path, mib: float, repeat: int, verify_crc: bool) -> None:
     rows.append(("2 workers (parts)", parallel(2)))
     base = None
     for name, fn in rows:
-        t = best(fn, repeat)
+        t, cpu = best(fn, repeat)
         base = base or t
         print(
             f"  {name:28s} {t:7.2f} s  {frames / t / 1e3:8.1f} k frames/s  "
-            f"{in_bytes / t / 1e6:7.1f} MB/s  {base / t:5.2f}x"
+            f"{in_bytes / t / 1e6:7.1f} MB/s  {base / t:5.2f}x   (CPU {cpu:6.2f} s: "
+            f"{in_bytes / cpu / 1e6:6.1f} MB per CPU-second)"
         )
     shutil.rmtree(out)
 
@@ -190,10 +213,10 @@ def bench_assemble(work: Path, n: int, repeat: int) -> None:
         def run() -> None:
             assemble_stores(parts, out, overwrite=True, progress=False)
 
-        t = best(run, repeat)
+        t, cpu = best(run, repeat)
         print(
             f"assemble {n:,} parts of one {shard_kib:6.1f} KiB shard each "
-            f"({n * shard_kib / 1024:6.1f} MiB in all): {t:6.2f} s (goal < 5 s)"
+            f"({n * shard_kib / 1024:6.1f} MiB in all): {t:6.2f} s (goal < 5 s), CPU {cpu:.2f} s"
         )
         shutil.rmtree(out)
         shutil.rmtree(work / f"parts{rows}")

@@ -31,6 +31,7 @@ import multiprocessing
 import os
 import shutil
 import sys
+import time
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
@@ -153,12 +154,14 @@ def ingest_unit(
     dropped_why: Optional[Mapping[str, str]] = None,
 ) -> Optional[Dict[str, Any]]:
     """Ingests ``unit`` of ``reader`` (the whole source's reader) into the part store
-    ``part`` (replacing whatever is there). Returns ``{"episodes", "frames"}``, or ``None``
+    ``part`` (replacing whatever is there). Returns ``{"episodes", "frames",
+    "cpu_seconds"}`` (the CPU time of this call), or ``None``
     when the unit holds no episode (no part is written then). ``dropped_why``: why the
     features of ``reader`` outside ``features`` were dropped, in the whole ingest's terms
     (:func:`dropped_reasons`), for ``sources.json``."""
     from tempsample_rs.ingest.combine import ingest_sources
 
+    cpu0 = time.process_time()
     sub = reader.unit_reader(unit.items, unit.index, unit.count)
     if dropped_why is not None:
         sub.unit["dropped_why"] = dict(dropped_why)
@@ -180,7 +183,11 @@ def ingest_unit(
         if counted.exhausted and counted.yielded == 0:
             return None  # the unit holds no episode (an empty TFRecord file)
         raise
-    return {"episodes": report.num_episodes, "frames": report.num_frames}
+    return {
+        "episodes": report.num_episodes,
+        "frames": report.num_frames,
+        "cpu_seconds": time.process_time() - cpu0,
+    }
 
 
 class _Counting:
@@ -563,8 +570,6 @@ def ingest_mcap_parallel(
     make the assemble fail with a ``SchemaError`` naming the feature. ``unit_slice``: as in
     :func:`ingest_parallel` (returns ``None``; :func:`assemble_parts` finishes).
     """
-    import time
-
     from tempsample_rs.ingest.combine import _tqdm
     from tempsample_rs.ingest.mcap import (
         IngestSummary,
