@@ -28,9 +28,11 @@ import time
 from pathlib import Path
 from typing import Any, Dict, List, Optional
 
-import ray
 from tempsample_rs.assemble import assemble_stores
+from tempsample_rs.extras import require
 from tempsample_rs.ingest import parts as P
+
+ray = require("ray", "examples/ingest_ray.py")
 
 
 @ray.remote
