@@ -49,7 +49,8 @@ lint: setup
 # API reference (HTML under site/api) from the docstrings and the core's stub; a warning fails it.
 API_MODULES = tempsample_rs tempsample_rs.torch tempsample_rs.store tempsample_rs.errors \
 	tempsample_rs.extras tempsample_rs.remote tempsample_rs.planning tempsample_rs.reporting \
-	tempsample_rs.mixtures tempsample_rs.stats tempsample_rs.policy tempsample_rs.ingest tempsample_rs.sim
+	tempsample_rs.mixtures tempsample_rs.stats tempsample_rs.policy tempsample_rs.ingest tempsample_rs.sim \
+	tempsample_rs.assemble
 docs: setup
 	$(BIN)/python -W error -m pdoc --docformat google -o site/api $(API_MODULES)
 
