@@ -322,3 +322,57 @@ def test_plan_prints_the_working_set(store, capsys):
         assert name in out
     assert main(["plan", "--sizes", "10,20", "--locality", "1"]) != 0
     assert "--locality needs --store" in capsys.readouterr().err
+
+
+# -- reshard ----------------------------------------------------------------------------------
+
+
+def test_reshard_groups_tasks_and_keeps_episodes_values_and_stats(store, tmp_path, capsys):
+    from tempsample_rs.cli import main
+    from tempsample_rs.reshard import old_episode_index
+
+    out = tmp_path / "grouped"
+    assert main(["reshard", str(store.path), "--out", str(out), "--shard-mib", "0.001"]) == 0
+    assert "shards per task" in capsys.readouterr().out
+    new = ts.Store.open(out)
+    old_ids = old_episode_index(new)
+    assert old_episode_index(store) is None
+    assert sorted(old_ids.tolist()) == list(range(store.num_episodes))
+    assert new.task_names == store.task_names and new.features == store.features
+    assert np.all(np.diff(new.episode_tasks) >= 0), "tasks are contiguous"
+    np.testing.assert_array_equal(new.episode_tasks, store.episode_tasks[old_ids])
+    np.testing.assert_array_equal(new.episode_lengths, store.episode_lengths[old_ids])
+    for e in range(new.num_episodes):
+        o = old_ids[e]
+        a = new.gather(
+            np.arange(new.episode_starts[e], new.episode_starts[e] + new.episode_lengths[e])
+        )
+        b = store.gather(
+            np.arange(store.episode_starts[o], store.episode_starts[o] + store.episode_lengths[o])
+        )
+        np.testing.assert_array_equal(a["observation.state"], b["observation.state"])
+    # A shard holds one task's frames, except where one task ends and the next begins.
+    for s in range(len(new.shard_bytes)):
+        assert len(np.unique(new.episode_tasks[new.episode_shards == s])) <= 2
+    for t in range(new.num_tasks):
+        shards = np.unique(new.episode_shards[new.episode_tasks == t])
+        assert np.all(np.diff(shards) == 1), "a task's shards are consecutive"
+    old_stats, new_stats = store.stats, new.stats
+    for name, value in old_stats["features"]["observation.state"].items():
+        np.testing.assert_allclose(
+            new_stats["features"]["observation.state"][name], value, rtol=1e-12
+        )
+    # A ShardLocal order over the new layout needs a smaller working set for window 1.
+    before = sampler(store, 1).working_set_bytes(store, windows=1)
+    sizes = np.bincount(new.episode_tasks, weights=new.episode_lengths)
+    after = ts.IndexSampler(
+        new.episode_lengths,
+        new.episode_tasks,
+        ts.TaskMixture.proportional(sizes),
+        1000,
+        locality=ts.ShardLocal(1, shard_starts=new.shard_frame_starts),
+    ).working_set_bytes(new, windows=1)
+    assert after <= before
+    # The target must not hold a store already, unless --overwrite.
+    assert main(["reshard", str(store.path), "--out", str(out)]) != 0
+    assert main(["reshard", str(store.path), "--out", str(out), "--overwrite"]) == 0

@@ -15,7 +15,18 @@ from typing import List, Optional
 from tempsample_rs.commands import optional_modules
 
 # Order shown in --help.
-COMMANDS = ["demo", "plan", "inspect", "verify", "bench", "ingest", "sim", "experiment", "remix"]
+COMMANDS = [
+    "demo",
+    "plan",
+    "inspect",
+    "verify",
+    "bench",
+    "ingest",
+    "sim",
+    "experiment",
+    "remix",
+    "reshard",
+]
 
 
 def build_parser() -> argparse.ArgumentParser:
