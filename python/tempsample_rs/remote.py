@@ -28,18 +28,19 @@ import hashlib
 import http.client
 import json
 import os
+import random
 import socket
 import threading
 import time
-import urllib.error
 import urllib.parse
-import urllib.request
 import warnings
 import weakref
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import IO, Any, Callable, Dict, Iterable, Iterator, List, Optional, Set, Tuple
+
+import urllib3
 
 from tempsample_rs import _core
 from tempsample_rs.errors import InvalidArgumentError, RemoteStoreError
@@ -95,34 +96,106 @@ class _Fatal(Exception):
     """A failure that retrying cannot fix (permissions)."""
 
 
-class _Transport:
-    """Opens one file of the store for reading: ``(stream, length or None)``."""
+class _Short(OSError):
+    """The body ended before its announced length: the bytes received so far are kept and the
+    next attempt asks for the rest (``Range``)."""
 
-    def open(self, name: str) -> Tuple[IO[bytes], Optional[int]]:
+
+class _GaveUp(Exception):
+    """The transport's own retries are spent (urllib3's ``Retry``): not retried again."""
+
+
+class _Transport:
+    """Opens one file of the store for reading from byte ``offset``: ``(stream, length of the
+    body or None, offset served)``. A transport that cannot seek serves from 0."""
+
+    def open(self, name: str, offset: int = 0) -> Tuple[IO[bytes], Optional[int], int]:
         raise NotImplementedError
 
 
+#: Statuses urllib3 retries (with backoff, jitter and the server's ``Retry-After``).
+_RETRY_STATUSES = frozenset({408, 425, 429, 500, 502, 503, 504})
+
+
 class _HttpTransport(_Transport):
-    def __init__(self, base: str, timeout: float) -> None:
+    """urllib3: pooled keep-alive connections shared by the threads of this process.
+
+    Connection errors and the statuses above are retried inside urllib3 (``Retry``:
+    exponential backoff from ``backoff`` capped at 10 s, with jitter, honouring
+    ``Retry-After``). A body cut short after the headers is the cache's to retry: it resumes
+    with a ``Range`` request from the bytes it already has."""
+
+    def __init__(self, base: str, timeout: float, retries: int = 4, backoff: float = 0.25) -> None:
+        import urllib3
+
         self.base = base.rstrip("/")
         self.timeout = timeout
+        self._urllib3 = urllib3
+        self.retry = urllib3.Retry(
+            total=retries,
+            connect=retries,
+            read=retries,
+            status=retries,
+            other=0,
+            allowed_methods=frozenset({"GET"}),
+            status_forcelist=_RETRY_STATUSES,
+            backoff_factor=backoff,
+            backoff_max=10.0,
+            backoff_jitter=backoff / 2,
+            respect_retry_after_header=True,
+            raise_on_status=True,
+            redirect=5,
+        )
+        self._pid = os.getpid()
+        self._pool = self._new_pool()
 
-    def open(self, name: str) -> Tuple[IO[bytes], Optional[int]]:
+    def _new_pool(self) -> Any:
+        return self._urllib3.PoolManager(
+            num_pools=4,
+            maxsize=16,
+            headers={"User-Agent": "tempsample_rs"},
+            timeout=self._urllib3.Timeout(connect=self.timeout, read=self.timeout),
+            retries=self.retry,
+        )
+
+    def open(self, name: str, offset: int = 0) -> Tuple[IO[bytes], Optional[int], int]:
+        if os.getpid() != self._pid:
+            # A forked child must not share the parent's sockets.
+            self._pid, self._pool = os.getpid(), self._new_pool()
+        urllib3 = self._urllib3
         url = f"{self.base}/{urllib.parse.quote(name)}"
-        req = urllib.request.Request(url, headers={"User-Agent": "tempsample_rs"})
+        headers = {"Range": f"bytes={offset}-"} if offset else {}
         try:
-            resp = urllib.request.urlopen(req, timeout=self.timeout)
-        except urllib.error.HTTPError as exc:
-            exc.close()
-            if exc.code in (404, 410):
-                raise _NotFound(f"HTTP {exc.code} {exc.reason}") from None
-            if exc.code in (401, 403):
-                raise _Fatal(f"HTTP {exc.code} {exc.reason}") from None
-            raise OSError(f"HTTP {exc.code} {exc.reason}") from None
-        except urllib.error.URLError as exc:
-            raise OSError(f"cannot connect: {exc.reason}") from None
+            resp = self._pool.request("GET", url, headers=headers, preload_content=False)
+        except urllib3.exceptions.MaxRetryError as exc:
+            reason = exc.reason
+            what = (
+                "cannot connect"
+                if isinstance(reason, urllib3.exceptions.NewConnectionError)
+                else "gave up"
+            )
+            raise _GaveUp(f"{what} after {self.retry.total + 1} request(s): {reason}") from None
+        except urllib3.exceptions.HTTPError as exc:
+            raise OSError(f"{type(exc).__name__}: {exc}") from None
+        status = resp.status
+        if status >= 400:
+            resp.release_conn()
+            if status in (404, 410):
+                raise _NotFound(f"HTTP {status} {resp.reason}")
+            if status in (401, 403):
+                raise _Fatal(f"HTTP {status} {resp.reason}")
+            raise OSError(f"HTTP {status} {resp.reason}")
+        served = 0
+        if status == 206:
+            # "bytes START-END/TOTAL": resume only from where we asked.
+            content_range = resp.headers.get("Content-Range", "")
+            start = content_range.removeprefix("bytes ").split("-", 1)[0]
+            if not start.isdigit() or int(start) != offset:
+                resp.release_conn()
+                raise OSError(f"asked for bytes from {offset}, got Content-Range {content_range!r}")
+            served = offset
         length = resp.headers.get("Content-Length")
-        return resp, (int(length) if length is not None and length.isdigit() else None)
+        return resp, (int(length) if length is not None and length.isdigit() else None), served
 
 
 class _FileTransport(_Transport):
@@ -132,14 +205,17 @@ class _FileTransport(_Transport):
             raise InvalidArgumentError(f"{url}: file:// URLs must name a local path")
         self.root = Path(urllib.parse.unquote(parsed.path))
 
-    def open(self, name: str) -> Tuple[IO[bytes], Optional[int]]:
+    def open(self, name: str, offset: int = 0) -> Tuple[IO[bytes], Optional[int], int]:
         try:
             f = open(self.root / name, "rb")
         except FileNotFoundError:
             raise _NotFound("no such file") from None
         except PermissionError as exc:
             raise _Fatal(str(exc)) from None
-        return f, os.fstat(f.fileno()).st_size
+        size = os.fstat(f.fileno()).st_size
+        offset = min(offset, size)
+        f.seek(offset)
+        return f, size - offset, offset
 
 
 class _FsspecTransport(_Transport):
@@ -158,7 +234,7 @@ class _FsspecTransport(_Transport):
             raise RemoteStoreError(f"{url}: fsspec cannot open this URL: {exc}") from None
         self.root = root.rstrip("/")
 
-    def open(self, name: str) -> Tuple[IO[bytes], Optional[int]]:
+    def open(self, name: str, offset: int = 0) -> Tuple[IO[bytes], Optional[int], int]:
         path = f"{self.root}/{name}"
         try:
             f = self.fs.open(path, "rb")
@@ -167,7 +243,12 @@ class _FsspecTransport(_Transport):
         except PermissionError as exc:
             raise _Fatal(str(exc)) from None
         size = getattr(f, "size", None)
-        return f, (int(size) if isinstance(size, int) else None)
+        if not isinstance(size, int):
+            return f, None, 0
+        offset = min(offset, size)
+        if offset:
+            f.seek(offset)  # fsspec's buffered files read from here with ranged requests
+        return f, size - offset, offset
 
 
 class _OfflineTransport(_Transport):
@@ -176,17 +257,17 @@ class _OfflineTransport(_Transport):
     def __init__(self, url: str) -> None:
         self.url = url
 
-    def open(self, name: str) -> Tuple[IO[bytes], Optional[int]]:
+    def open(self, name: str, offset: int = 0) -> Tuple[IO[bytes], Optional[int], int]:
         raise _Fatal(
             "offline (offline=True or TEMPSAMPLE_OFFLINE=1) and this file is not in the cache; "
             "open the store once online to fetch it"
         )
 
 
-def _transport(url: str, timeout: float) -> _Transport:
+def _transport(url: str, timeout: float, retries: int = 4, backoff: float = 0.25) -> _Transport:
     scheme = url.split("://", 1)[0].lower()
     if scheme in ("http", "https"):
-        return _HttpTransport(url, timeout)
+        return _HttpTransport(url, timeout, retries, backoff)
     if scheme == "file":
         return _FileTransport(url)
     return _FsspecTransport(url)
@@ -213,6 +294,8 @@ class CacheStats:
     prefetched: int = 0
     evictions: int = 0
     failed_attempts: int = 0
+    #: Bytes read off the network (or the source), failed and resumed attempts included.
+    bytes_received: int = 0
     resident_bytes: int = 0
     resident_shards: int = 0
 
@@ -574,12 +657,17 @@ class RemoteCache:
         failures: List[str] = []
         for attempt in range(attempts):
             if attempt:
-                time.sleep(min(self.backoff * (2 ** (attempt - 1)), 10.0))
+                # Exponential backoff with jitter, so processes that failed together do not
+                # come back together.
+                delay = min(self.backoff * (2 ** (attempt - 1)), 10.0)
+                time.sleep(delay * (0.75 + random.random() / 2))
                 with self._mu:
                     self._stats.failed_attempts += 1
             problem: Optional[str]
+            keep = False  # a body cut short: resume from what arrived
             try:
-                received = self._fetch_once(name, dest, size)
+                have = dest.stat().st_size if attempt and dest.exists() else 0
+                received = self._fetch_once(name, dest, size, have)
                 if size is not None and received != size:
                     problem = f"size mismatch: expected {size} bytes, received {received}"
                 else:
@@ -590,42 +678,65 @@ class RemoteCache:
                 if optional:
                     return
                 raise RemoteStoreError(f"{self.url}: {name}: not found ({exc})") from None
-            except _Fatal as exc:
+            except (_Fatal, _GaveUp) as exc:
                 with contextlib.suppress(FileNotFoundError):
                     os.unlink(dest)
                 raise RemoteStoreError(f"{self.url}: {name}: {exc}") from None
+            except _Short as exc:
+                problem, keep = str(exc), True
             except (OSError, http.client.HTTPException, socket.timeout) as exc:
                 problem = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
             if problem is None:
                 return
             failures.append(problem)
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(dest)
+            if not keep:
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(dest)
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(dest)
         raise RemoteStoreError(
             f"{self.url}: {name}: download failed after {attempts} attempt(s) "
             f"({self.retries} retries); last error: {failures[-1]}"
             + ("" if len(set(failures)) == 1 else f"; all errors: {'; '.join(failures)}")
         )
 
-    def _fetch_once(self, name: str, dest: Path, size: Optional[int]) -> int:
-        stream, length = self._transport.open(name)
+    def _fetch_once(self, name: str, dest: Path, size: Optional[int], have: int = 0) -> int:
+        """One request for ``name`` into ``dest``, asking for the bytes from ``have`` on (a
+        partial download kept from the previous attempt); returns the bytes ``dest`` holds.
+        A server that ignores the range sends everything and ``dest`` starts over."""
+        stream, length, served = self._transport.open(name, have)
         try:
-            if length is not None and size is not None and length != size:
-                raise OSError(f"the server announces {length} bytes, the manifest {size}")
-            received = 0
-            with open(dest, "wb") as f:
-                while True:
-                    chunk = stream.read(_CHUNK)
-                    if not chunk:
-                        break
-                    f.write(chunk)
-                    received += len(chunk)
-                    if size is not None and received > size:
-                        break
+            total = None if length is None else served + length
+            if total is not None and size is not None and total != size:
+                raise OSError(f"the server announces {total} bytes, the manifest {size}")
+            received = served
+            with open(dest, "r+b" if served and dest.exists() else "wb") as f:
+                f.seek(served)
+                f.truncate()
+                # read1 hands over what has arrived, so a body cut short keeps its bytes
+                # (urllib3's read(n) discards a partial buffer when the connection drops).
+                read = getattr(stream, "read1", None) or stream.read
+                try:
+                    while True:
+                        chunk = read(_CHUNK)
+                        if not chunk:
+                            break
+                        f.write(chunk)
+                        received += len(chunk)
+                        with self._mu:
+                            self._stats.bytes_received += len(chunk)
+                        if size is not None and received > size:
+                            break
+                except (OSError, http.client.HTTPException, urllib3.exceptions.HTTPError) as exc:
+                    f.flush()
+                    raise _Short(
+                        f"connection closed after {received} of {total} bytes "
+                        f"({type(exc).__name__})"
+                    ) from None
                 f.flush()
                 os.fsync(f.fileno())
-            if length is not None and received < length:
-                raise OSError(f"connection closed after {received} of {length} bytes")
+            if total is not None and received < total:
+                raise _Short(f"connection closed after {received} of {total} bytes")
             return received
         finally:
             stream.close()
@@ -706,7 +817,7 @@ def open_cache(
     options = (cache_bytes, retries, backoff, prefetch_threads)
     if offline:
         return _open_cached(url, base, pointer, _OfflineTransport(url), options)
-    transport = _transport(url, float(timeout))
+    transport = _transport(url, float(timeout), int(retries), float(backoff))
 
     # The manifest decides the store id, so it is fetched before anything else.
     probe = RemoteCache(
