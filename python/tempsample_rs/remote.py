@@ -29,7 +29,6 @@ import http.client
 import json
 import os
 import random
-import socket
 import threading
 import time
 import urllib.parse
@@ -684,7 +683,7 @@ class RemoteCache:
                 raise RemoteStoreError(f"{self.url}: {name}: {exc}") from None
             except _Short as exc:
                 problem, keep = str(exc), True
-            except (OSError, http.client.HTTPException, socket.timeout) as exc:
+            except (TimeoutError, OSError, http.client.HTTPException) as exc:
                 problem = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
             if problem is None:
                 return
