@@ -22,6 +22,7 @@ COMMANDS = [
     "verify",
     "bench",
     "ingest",
+    "assemble",
     "sim",
     "experiment",
     "remix",

@@ -26,6 +26,7 @@ EXTRA_OF = {
     "gymnasium_robotics": "sim",
     "matplotlib": "plot",
     "scipy": "sim",
+    "ray": "distributed",
 }
 
 
