@@ -26,6 +26,7 @@ COMMANDS = [
     "sim",
     "experiment",
     "remix",
+    "reshard",
 ]
 
 
