@@ -95,7 +95,7 @@ def test_metadata(store_path):
     assert list(s.features) == list(FEATURES), "declaration order is kept"
     assert s.path == store_path
     m = s.manifest
-    assert m["format"] == FORMAT_NAME == "tempsample-store" and m["version"] == FORMAT_VERSION == 2
+    assert m["format"] == FORMAT_NAME == "tempsample-store" and m["version"] == FORMAT_VERSION == 3
     assert m["totals"]["num_frames"] == sum(LENGTHS)
     assert len(m["shards"]) > 1, "the small shard_bytes must have split the store"
     with pytest.raises(ValueError):

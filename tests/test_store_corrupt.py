@@ -188,7 +188,7 @@ def test_targeted_damage(pristine, tmp_path):
     (p / "episodes.bin").write_bytes(bytes(table))
 
     p = case("wrong_version")
-    edit_manifest(p, lambda m: m.update(version=3))
+    edit_manifest(p, lambda m: m.update(version=4))
 
     p = case("wrong_format")
     edit_manifest(p, lambda m: m.update(format="webdataset"))
@@ -224,7 +224,7 @@ def test_targeted_damage(pristine, tmp_path):
     )
     failed("table_magic", "StoreCorruptError", "magic")
     failed("table_entry_flip", "StoreCorruptError", "episode 1")
-    failed("wrong_version", "StoreFormatError", "version", "3")
+    failed("wrong_version", "StoreFormatError", "version", "4")
     failed("wrong_format", "StoreFormatError", "webdataset")
     failed("manifest_not_json", "StoreFormatError", "manifest.json")
     failed("manifest_missing", "StoreCorruptError", "no manifest.json")

@@ -97,7 +97,7 @@ def test_stats_match_numpy_overall_and_per_task(written):
     path, eps = written
     store = Store.open(path)
     assert len(store.manifest["shards"]) > 2, "episodes must spread over several shards"
-    assert store.manifest["version"] == FORMAT_VERSION == 2 and READ_VERSIONS == (1, 2)
+    assert store.manifest["version"] == FORMAT_VERSION == 3 and READ_VERSIONS == (1, 2, 3)
     stats = store.stats
     assert set(stats) == {"features", "tasks"}
     assert list(stats["features"]) == list(FEATURES), "schema order"
@@ -206,9 +206,9 @@ def test_stores_without_stats_still_open(tmp_path):
     (tmp_path / "on" / "manifest.json").write_text(json.dumps(m))
     with pytest.raises(StoreFormatError, match="version 2"):
         Store.open(tmp_path / "on")
-    m["version"] = 3
+    m["version"] = 4
     (tmp_path / "on" / "manifest.json").write_text(json.dumps(m))
-    with pytest.raises(StoreFormatError, match="version.*1 or 2"):
+    with pytest.raises(StoreFormatError, match="version.*1 or 2 or 3"):
         Store.open(tmp_path / "on")
 
 

@@ -24,6 +24,7 @@ __all__ = [
     "SchemaError",
     "UnknownFeatureError",
     "GatherIndexError",
+    "ImageDecodeError",
     "ResumeStateError",
     "IngestError",
 ]
@@ -101,6 +102,13 @@ class UnknownFeatureError(StoreError, KeyError):
 
 class GatherIndexError(StoreError, IndexError):
     """A global frame id outside [0, num_frames)."""
+
+
+class ImageDecodeError(StoreError, ValueError):
+    """A stored image that does not decode (corrupt or truncated bytes) or whose decoded size
+    differs from its feature's declared ``[H, W, C]``. The message names the shard file, the
+    feature, the frame index within its episode, the episode and the global index. The gather
+    that raised it returns nothing: its output buffers hold partial data."""
 
 
 class ResumeStateError(TempsampleError, ValueError):

@@ -42,6 +42,8 @@ __all__ = [
     "NORMALIZE_MODES",
     "Normalizer",
     "compute_stats",
+    "image_moments_of",
+    "image_stats_frames",
     "merge_moments",
     "moments_of",
     "normalize_arrays",
@@ -73,6 +75,37 @@ def moments_of(rows: np.ndarray) -> Moments:
     mean = x.mean(axis=0)
     m2 = np.square(x - mean).sum(axis=0)
     return n, mean, m2, x.min(axis=0), x.max(axis=0)
+
+
+def image_stats_frames(length: int) -> np.ndarray:
+    """The frames of an episode of ``length`` frames whose pixels enter an image feature's
+    statistics: LeRobot's ``compute_stats.sample_indices`` (the writer picks the same)."""
+    k = max(min(length, 100), min(int(length**0.75), 10_000))
+    return np.round(np.linspace(0, length - 1, k)).astype(np.int64)
+
+
+def image_moments_of(frames: np.ndarray) -> Moments:
+    """Per-channel moments of sampled frames ``[N, H, W, C]`` (uint8) in LeRobot's scale
+    (``pixel / 255``), as the writer computes them: frames whose longer side is 300 or more
+    are strided by ``int(longer side / 150)`` (LeRobot's ``auto_downsample_height_width``);
+    ``count`` is ``N`` and ``M2`` is per pixel of a frame, so merged episodes weigh each frame
+    equally. Result arrays have shape ``(C, 1, 1)``."""
+    n, h, w, c = frames.shape
+    if max(h, w) >= 300:
+        step = w // 150 if w > h else h // 150
+        frames = frames[:, ::step, ::step]
+    x = frames.reshape(-1, c).astype(np.float64) / 255.0
+    per_frame = x.shape[0] / n
+    mean = x.mean(axis=0)
+    m2 = np.square(x - mean).sum(axis=0) / per_frame
+    shape = (c, 1, 1)
+    return (
+        n,
+        mean.reshape(shape),
+        m2.reshape(shape),
+        x.min(axis=0).reshape(shape),
+        x.max(axis=0).reshape(shape),
+    )
 
 
 def merge_moments(a: Moments, b: Moments) -> Moments:
@@ -118,14 +151,17 @@ def compute_stats(store: Any, features: Optional[Iterable[str]] = None) -> Stats
 
     Reads every frame once, one episode at a time (each episode is a chunk; chunks are merged
     with Chan et al.'s formula in float64). Use it for stores written before ``stats.json``
-    existed or with ``stats=False``, or to cross-check the stored numbers.
+    existed or with ``stats=False``, or to cross-check the stored numbers. Image features:
+    the frames LeRobot samples (:func:`image_stats_frames`) are decoded, as the writer does.
     """
     specs = store.features
     names = list(specs) if features is None else list(features)
     for n in names:
         if n not in specs:
             raise UnknownFeatureError(f"unknown feature {n!r}; the store has: {', '.join(specs)}")
-    shapes = {n: tuple(specs[n]["shape"]) for n in names}
+    shapes = {n: stats_shape(specs[n]) for n in names}
+    images = [n for n in names if specs[n].get("dtype") == "image"]
+    numeric = [n for n in names if n not in images]
     per_task_ok = {
         n: int(np.prod(shapes[n], dtype=np.int64)) <= MAX_TASK_STATS_ELEMENTS for n in names
     }
@@ -140,9 +176,15 @@ def compute_stats(store: Any, features: Optional[Iterable[str]] = None) -> Stats
     ]
     starts, lengths, tasks = store.episode_starts, store.episode_lengths, store.episode_tasks
     for start, length, task in zip(starts.tolist(), lengths.tolist(), tasks.tolist()):
-        batch = store.gather(np.arange(start, start + length, dtype=np.int64), features=names)
+        batch = {}
+        if numeric:
+            ids = np.arange(start, start + length, dtype=np.int64)
+            batch = store.gather(ids, features=numeric)
+        if images:
+            picks = start + image_stats_frames(length)
+            batch.update(store.gather(picks, features=images))
         for n in names:
-            m = moments_of(batch[n])
+            m = image_moments_of(batch[n]) if n in images else moments_of(batch[n])
             overall[n] = merge_moments(overall[n], m)
             if per_task_ok[n]:
                 per_task[task][n] = merge_moments(per_task[task][n], m)
@@ -153,6 +195,15 @@ def compute_stats(store: Any, features: Optional[Iterable[str]] = None) -> Stats
             for i, name in enumerate(store.task_names)
         },
     }
+
+
+def stats_shape(spec: Mapping[str, Any]) -> Tuple[int, ...]:
+    """Shape of a feature's statistics: its own shape, or ``(C, 1, 1)`` for an image feature
+    (per-channel, LeRobot's layout, values scaled to [0, 1])."""
+    shape = tuple(int(d) for d in spec["shape"])
+    if spec.get("dtype") == "image":
+        return (shape[-1], 1, 1)
+    return shape
 
 
 def validate_stats(doc: Any, features: Mapping[str, Mapping[str, Any]], where: str) -> Stats:
@@ -180,7 +231,7 @@ def validate_stats(doc: Any, features: Mapping[str, Mapping[str, Any]], where: s
         for name, entry in group.items():
             if name not in features:
                 raise bad(f"{field}[{name!r}]", "is not a feature of the store")
-            shape = tuple(features[name]["shape"])
+            shape = stats_shape(features[name])
             if not isinstance(entry, Mapping) or not isinstance(entry.get("count"), int):
                 raise bad(f"{field}[{name!r}]", "needs an integer 'count' and mean/std/min/max")
             for key in _STAT_KEYS:
@@ -191,7 +242,7 @@ def validate_stats(doc: Any, features: Mapping[str, Mapping[str, Any]], where: s
                 if got != shape:
                     raise bad(
                         f"{field}[{name!r}].{key}",
-                        f"has shape {list(got)}, the feature has shape {list(shape)}",
+                        f"has shape {list(got)}, the feature's statistics have shape {list(shape)}",
                     )
         # Schema order (the file's JSON objects are sorted by key).
         return {n: group[n] for n in features if n in group}
@@ -217,10 +268,17 @@ class Normalizer:
     Args:
         stats: ``{"features": {name: {"mean", "std", "min", "max", ...}}}`` (``store.stats``,
             :func:`compute_stats`, or your own numbers in that layout).
-        mode: ``"mean_std"`` or ``"min_max"`` for every float feature of ``features`` (integer
-            and bool features are left as they are), or a dict ``feature -> mode`` (``None``
-            skips one) naming exactly the features to normalise (integer ones come back as
-            float32).
+        mode: ``"mean_std"`` or ``"min_max"`` for every float feature and every image feature
+            of ``features`` (integer and bool features are left as they are), or a dict
+            ``feature -> mode`` (``None`` skips one) naming exactly the features to normalise
+            (integer ones come back as float32).
+
+    Image features (``"dtype": "image"``) have per-channel statistics of ``pixel / 255``
+    (LeRobot's convention), so a uint8 frame ``x`` becomes ``(x / 255 - mean) / std``
+    (``mean_std``) in float32; :meth:`unnormalize` returns pixel values (0..255 as floats).
+    The channel axis is found from the array: the last axis for ``[..., H, W, C]`` (what
+    :meth:`Store.gather <tempsample_rs.Store.gather>` returns), else the third from last for
+    channels-first ``[..., C, H, W]``.
         features: The feature schema (``store.features``), to resolve a string mode and check
             dtypes; default: every feature in ``stats``, treated as float.
         eps: Floor of ``std`` / ``max - min``.
@@ -251,7 +309,7 @@ class Normalizer:
         modes: Dict[str, str] = {}
         if isinstance(mode, str):
             _check_mode(mode, "normalize")
-            modes = {n: mode for n, spec in schema.items() if np.dtype(spec["dtype"]).kind == "f"}
+            modes = {n: mode for n, spec in schema.items() if _kind(spec) in ("f", "image")}
         elif isinstance(mode, Mapping):
             for name, m in mode.items():
                 if name not in schema:
@@ -261,7 +319,7 @@ class Normalizer:
                 if m is None:
                     continue
                 _check_mode(m, f"normalize[{name!r}]")
-                if np.dtype(schema[name]["dtype"]).kind == "b":
+                if _kind(schema[name]) == "b":
                     raise InvalidArgumentError(
                         f"normalize[{name!r}]: feature is bool; only numeric features normalise"
                     )
@@ -275,6 +333,8 @@ class Normalizer:
         self.eps = float(eps)
         self._offset: Dict[str, np.ndarray] = {}
         self._scale: Dict[str, np.ndarray] = {}
+        #: Image features: their channel count (statistics are per channel, in pixel units).
+        self._channels: Dict[str, int] = {}
         for name, m in modes.items():
             entry = per_feature.get(name)
             if entry is None:
@@ -283,7 +343,7 @@ class Normalizer:
                     f"(stats hold: {', '.join(per_feature) or 'nothing'})"
                 )
             arrays = {k: np.asarray(entry[k], dtype=np.float64) for k in _STAT_KEYS}
-            shape = tuple(schema[name]["shape"])
+            shape = stats_shape(schema[name])
             for k, a in arrays.items():
                 if a.shape != shape:
                     raise InvalidArgumentError(
@@ -297,6 +357,11 @@ class Normalizer:
                         f"normalize: {k} of feature {name!r} is not finite everywhere (NaN or "
                         "inf values were stored with allow_nan=True); cannot normalise it"
                     )
+            if _kind(schema[name]) == "image":
+                # Statistics of pixel / 255: in pixel units the same map is offset and scale
+                # times 255, so frames normalise straight from uint8.
+                arrays = {k: a * 255.0 for k, a in arrays.items()}
+                self._channels[name] = int(shape[0])
             if m == "mean_std":
                 offset, scale = arrays["mean"], np.maximum(arrays["std"], self.eps)
             else:
@@ -318,13 +383,38 @@ class Normalizer:
             "stats": h.hexdigest()[:16],
         }
 
-    def _params(self, name: str, dtype: np.dtype) -> Tuple[np.ndarray, np.ndarray]:
-        key = (name, dtype.str)
+    def _params(
+        self, name: str, dtype: np.dtype, shape: Tuple[int, ...]
+    ) -> Tuple[np.ndarray, np.ndarray]:
+        key = (name, dtype.str, shape)
         got = self._typed.get(key)
         if got is None:
-            got = (self._offset[name].astype(dtype), self._scale[name].astype(dtype))
+            got = (
+                self._offset[name].reshape(shape).astype(dtype),
+                self._scale[name].reshape(shape).astype(dtype),
+            )
             self._typed[key] = got
         return got
+
+    def _param_shape(self, name: str, x: Any) -> Tuple[int, ...]:
+        """The shape the statistics broadcast with against ``x``."""
+        shape = self._offset[name].shape
+        c = self._channels.get(name)
+        if c is not None:
+            if x.ndim >= 3 and x.shape[-1] == c:
+                return (c,)  # [..., H, W, C]
+            if x.ndim >= 3 and x.shape[-3] == c:
+                return (c, 1, 1)  # [..., C, H, W]
+            raise InvalidArgumentError(
+                f"{name}: image array of shape {list(x.shape)} has no axis of {c} channels "
+                "last ([..., H, W, C]) or third from last ([..., C, H, W])"
+            )
+        if tuple(x.shape[x.ndim - len(shape) :]) != shape or x.ndim < len(shape):
+            raise InvalidArgumentError(
+                f"{name}: array of shape {list(x.shape)} does not end in the feature shape "
+                f"{list(shape)}"
+            )
+        return tuple(shape)
 
     @staticmethod
     def _work_dtype(dtype: np.dtype) -> np.dtype:
@@ -352,25 +442,20 @@ class Normalizer:
         return out
 
     def _apply(self, name: str, x: Any, inverse: bool, inplace: bool) -> Any:
-        shape = self._offset[name].shape
-        if tuple(x.shape[x.ndim - len(shape) :]) != shape or x.ndim < len(shape):
-            raise InvalidArgumentError(
-                f"{name}: array of shape {list(x.shape)} does not end in the feature shape "
-                f"{list(shape)}"
-            )
+        shape = self._param_shape(name, x)
         if _is_torch(x):
             import torch
 
             dt = x.dtype if x.is_floating_point() else torch.float32
-            t_off = torch.as_tensor(self._offset[name], dtype=dt, device=x.device)
-            t_sc = torch.as_tensor(self._scale[name], dtype=dt, device=x.device)
+            t_off = torch.as_tensor(self._offset[name].reshape(shape), dtype=dt, device=x.device)
+            t_sc = torch.as_tensor(self._scale[name].reshape(shape), dtype=dt, device=x.device)
             t = x.to(dt)
             return t * t_sc + t_off if inverse else (t - t_off) / t_sc
         arr = np.asarray(x)
         if arr.dtype.kind == "b":
             raise InvalidArgumentError(f"{name}: bool arrays are not normalised")
         work = self._work_dtype(arr.dtype)
-        off, sc = self._params(name, work)
+        off, sc = self._params(name, work, shape)
         if inplace and arr.dtype == work and arr.flags.writeable:
             y = arr
         else:
@@ -384,6 +469,13 @@ class Normalizer:
         if arr.dtype == np.float16:
             return y.astype(np.float16)
         return y
+
+
+def _kind(spec: Mapping[str, Any]) -> str:
+    """numpy's dtype kind of a feature (``"image"`` for image features)."""
+    if spec.get("dtype") == "image":
+        return "image"
+    return str(np.dtype(spec["dtype"]).kind)
 
 
 def _check_mode(mode: Any, what: str) -> None:

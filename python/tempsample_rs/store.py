@@ -34,9 +34,11 @@ from tempsample_rs.errors import (
 )
 
 __all__ = [
+    "DEFAULT_IMAGE_QUALITY",
     "DEFAULT_SHARD_BYTES",
     "DTYPES",
     "FORMAT_NAME",
+    "IMAGE_ENCODINGS",
     "FORMAT_VERSION",
     "READ_VERSIONS",
     "Store",
@@ -48,10 +50,15 @@ __all__ = [
 FORMAT_NAME: str = _core.STORE_FORMAT_NAME
 #: Store layout version written and read by this library.
 FORMAT_VERSION: int = _core.STORE_FORMAT_VERSION
-#: Store layout versions this library opens (1: no statistics; 2: optional ``stats.json``).
+#: Store layout versions this library opens (1: no statistics; 2: optional ``stats.json``;
+#: 3: image features).
 READ_VERSIONS: Tuple[int, ...] = tuple(_core.STORE_READ_VERSIONS)
 #: Default target size of one shard file.
 DEFAULT_SHARD_BYTES: int = 256 << 20
+#: Encodings of image features (``{"dtype": "image", "shape": [H, W, C], "encoding": ...}``).
+IMAGE_ENCODINGS = ("jpeg", "png")
+#: JPEG quality the writer encodes image frames with unless told otherwise.
+DEFAULT_IMAGE_QUALITY = 95
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -72,6 +79,17 @@ DTYPES = (
 )
 _META = ("index", "episode_index", "frame_index", "task_index")
 _INT64_MAX = np.iinfo(np.int64).max
+_BYTES_LIKE = (bytes, bytearray, memoryview)
+
+
+def _element_dtype(spec: Mapping[str, Any]) -> np.dtype:
+    """The numpy dtype a feature's frames come back as (uint8 for image features)."""
+    name = spec["dtype"]
+    return np.dtype(np.uint8 if name == "image" else name).newbyteorder("<")
+
+
+def _is_image(spec: Optional[Mapping[str, Any]]) -> bool:
+    return spec is not None and spec.get("dtype") == "image"
 
 
 def _normalize_features(features: Any) -> Dict[str, Dict[str, Any]]:
@@ -128,6 +146,9 @@ class StoreWriter:
         features: Feature schema in LeRobot ``info.json`` form:
             ``{"observation.state": {"dtype": "float32", "shape": [7]}, ...}``. dtypes:
             float16/32/64, int8..64, uint8..64, bool. An optional ``names`` entry is kept.
+            Image features: ``{"dtype": "image", "shape": [H, W, C], "encoding": "jpeg"}``
+            (or ``"png"``; C is 1 or 3): frames are stored encoded and decoded by
+            :meth:`Store.gather` into ``uint8 [H, W, C]``.
         shard_bytes: Target shard file size. Episodes are never split across shards.
         allow_nan: Store NaN/inf in float features instead of raising ``SchemaError``.
         overwrite: Replace an existing store at ``path`` (only store files are removed).
@@ -137,6 +158,11 @@ class StoreWriter:
         stats: Compute per-feature statistics (mean, std, min, max, count per element,
             overall and per task) while writing and store them as ``stats.json``
             (:attr:`Store.stats`). Costs two passes over each episode's values in float64.
+            Image features get per-channel statistics of a sample of frames (LeRobot's
+            ``compute_stats``: values scaled to [0, 1]); frames given encoded are decoded
+            for it.
+        image_quality: JPEG quality (1-100) of image frames the writer encodes (frames given
+            as pixels). PNG is lossless; frames given as encoded bytes are stored as they are.
     """
 
     def __init__(
@@ -150,11 +176,20 @@ class StoreWriter:
         allow_empty: bool = False,
         fsync: bool = True,
         stats: bool = True,
+        image_quality: int = DEFAULT_IMAGE_QUALITY,
     ) -> None:
         self._done = True  # until the core writer exists, __del__ has nothing to warn about
         self._features = _normalize_features(features)
         if not isinstance(shard_bytes, (int, np.integer)) or shard_bytes <= 0:
             raise InvalidArgumentError(f"shard_bytes must be an int > 0, got {shard_bytes!r}")
+        if (
+            isinstance(image_quality, bool)
+            or not isinstance(image_quality, (int, np.integer))
+            or not 1 <= image_quality <= 100
+        ):
+            raise InvalidArgumentError(
+                f"image_quality must be an int in 1..100, got {image_quality!r}"
+            )
         self._core = _core.StoreWriterCore(
             os.fspath(path),
             json.dumps(self._features),
@@ -164,10 +199,9 @@ class StoreWriter:
             bool(allow_empty),
             bool(fsync),
             bool(stats),
+            int(image_quality),
         )
-        self._dtypes = {
-            n: np.dtype(s["dtype"]).newbyteorder("<") for n, s in self._features.items()
-        }
+        self._dtypes = {n: _element_dtype(s) for n, s in self._features.items()}
         self._done = False
 
     @property
@@ -197,12 +231,17 @@ class StoreWriter:
             task: Task name; tasks get indices in order of first appearance.
             data: One array ``[T, *shape]`` per declared feature, all with the same ``T > 0``.
                 numpy arrays must have the declared dtype; other sequences are converted to it.
+                An image feature takes either its pixels, ``uint8 [T, H, W, C]`` (encoded by
+                the writer), or a sequence of ``T`` encoded images (``bytes``, JPEG or PNG as
+                declared), stored exactly as given after a check of each header.
             instruction: Language instruction of the task (stored once per task).
 
         Raises:
             SchemaError: missing/extra features, wrong dtype or shape, empty episode, different
-                ``T`` across features, or NaN/inf without ``allow_nan`` (the message names the
-                feature, the episode and the expected vs actual value). Nothing is written.
+                ``T`` across features, NaN/inf without ``allow_nan``, or an encoded image whose
+                header is not the declared format, height, width and channels (the message
+                names the feature, the episode, the frame and the expected vs actual value).
+                Nothing is written.
         """
         if not isinstance(task, str):
             raise InvalidArgumentError(f"task must be a task name (str), got {task!r}")
@@ -214,9 +253,14 @@ class StoreWriter:
             )
         episode = self.num_episodes
         items: List[Tuple[str, str, List[int], np.ndarray]] = []
+        encoded: List[Tuple[str, List[bytes]]] = []
         for name, value in data.items():
             if not isinstance(name, str):
                 raise SchemaError(f"episode {episode}: feature names must be strings, got {name!r}")
+            frames = self._encoded_frames(name, value)
+            if frames is not None:
+                encoded.append((name, frames))
+                continue
             want = self._dtypes.get(name)
             if isinstance(value, np.ndarray) or want is None:
                 arr = np.asarray(value)
@@ -237,7 +281,26 @@ class StoreWriter:
                 arr = arr.astype(arr.dtype.newbyteorder("<"))
             arr = np.ascontiguousarray(arr)
             items.append((name, arr.dtype.name, list(arr.shape), arr.reshape(-1).view(np.uint8)))
-        return int(self._core.add_episode(task, instruction, items))
+        return int(self._core.add_episode(task, instruction, items, encoded))
+
+    def _encoded_frames(self, name: str, value: Any) -> Optional[List[bytes]]:
+        """An image feature's value as encoded frames, or None when it is an array of pixels
+        (or the feature is not an image feature)."""
+        if not _is_image(self._features.get(name)) or isinstance(value, np.ndarray):
+            return None
+        if isinstance(value, _BYTES_LIKE) or not isinstance(value, Sequence) or not value:
+            return None
+        if not isinstance(value[0], _BYTES_LIKE):
+            return None
+        frames = []
+        for j, frame in enumerate(value):
+            if not isinstance(frame, _BYTES_LIKE):
+                raise SchemaError(
+                    f"episode {self.num_episodes}: feature {name!r}: frame {j} is "
+                    f"{type(frame).__name__}; a sequence of encoded images holds bytes only"
+                )
+            frames.append(frame if isinstance(frame, bytes) else bytes(frame))
+        return frames
 
     def commit(self) -> Path:
         """Writes the episode table and the manifest; returns the store path."""
@@ -305,10 +368,10 @@ class Store:
             name: {"dtype": spec["dtype"], "shape": list(spec["shape"])}
             for name, spec in manifest["features"].items()
         }
-        self._dtypes = {
-            name: np.dtype(spec["dtype"]).newbyteorder("<")
-            for name, spec in self._feature_specs.items()
-        }
+        for name, spec in manifest["features"].items():
+            if spec.get("dtype") == "image":
+                self._feature_specs[name]["encoding"] = spec["encoding"]
+        self._dtypes = {name: _element_dtype(spec) for name, spec in self._feature_specs.items()}
         self._shapes = {name: tuple(spec["shape"]) for name, spec in self._feature_specs.items()}
         self._task_names = [t["name"] for t in manifest["tasks"]]
         self._task_instructions = [t.get("instruction") for t in manifest["tasks"]]
@@ -504,11 +567,33 @@ class Store:
 
     @property
     def features(self) -> Dict[str, Dict[str, Any]]:
-        """Feature schema: name -> ``{"dtype": str, "shape": [..]}``."""
-        return {
-            n: {"dtype": s["dtype"], "shape": list(s["shape"])}
-            for n, s in self._feature_specs.items()
-        }
+        """Feature schema: name -> ``{"dtype": str, "shape": [..]}`` (image features also
+        have ``"encoding"``; their ``dtype`` is ``"image"`` and gathers return uint8)."""
+        return {n: {**s, "shape": list(s["shape"])} for n, s in self._feature_specs.items()}
+
+    @property
+    def image_features(self) -> List[str]:
+        """Names of the image features, in schema order."""
+        return [n for n, s in self._feature_specs.items() if _is_image(s)]
+
+    def read_encoded(self, feature: str, index: int) -> bytes:
+        """The stored (encoded) bytes of image feature ``feature`` at global frame ``index``:
+        exactly what was written (or what the writer encoded).
+
+        Raises:
+            UnknownFeatureError: no such feature.
+            InvalidArgumentError: ``feature`` is not an image feature.
+            GatherIndexError: ``index`` outside ``[0, num_frames)``.
+        """
+        if feature not in self._feature_specs:
+            raise UnknownFeatureError(
+                f"unknown feature {feature!r}; the store has: {', '.join(self._feature_specs)}"
+            )
+        idx = _index_array([index], "index")
+        if self._remote is None:
+            return bytes(self._core.read_encoded(feature, int(idx[0])))
+        with self._remote.acquire(self._shards_of(idx)):
+            return bytes(self._core.read_encoded(feature, int(idx[0])))
 
     @property
     def has_stats(self) -> bool:
@@ -592,11 +677,16 @@ class Store:
         Returns:
             Each selected feature, ``<feature>_is_pad`` for those with deltas, and int64 ``[B]``
             ``index``, ``episode_index``, ``frame_index`` (within the episode), ``task_index``.
+            Image features are decoded (on the gather threads, GIL released) into uint8
+            ``[B, H, W, C]`` (``[B, T, H, W, C]`` with deltas).
 
         Raises:
             GatherIndexError: an id outside ``[0, num_frames)`` (the message names it).
             UnknownFeatureError: a feature the store does not have.
             InvalidArgumentError: non-integer deltas, a bad ``out`` array or ``episode_index``.
+            ImageDecodeError: a stored image that does not decode or has another size than
+                declared (the message names the feature, frame, episode and shard file); the
+                ``out`` arrays then hold partial data.
         """
         idx = _index_array(index, "index")
         ep = None if episode_index is None else _index_array(episode_index, "episode_index")

@@ -8,10 +8,11 @@ use std::sync::{Arc, Mutex};
 
 use numpy::{PyArray1, PyArrayDyn, PyArrayMethods, PyReadonlyArray1, PyReadwriteArray};
 use pyo3::prelude::*;
-use pyo3::types::PyTuple;
+use pyo3::pybacked::PyBackedBytes;
+use pyo3::types::{PyBytes, PyTuple};
 use tempsample_core::store::{
-    Advice, DType, EpisodeData, FeatureRequest, GatherMeta, Schema, Store, StoreError, StoreWriter,
-    WriterOptions,
+    Advice, DType, EncodedFrames, EpisodeData, FeatureRequest, GatherMeta, Schema, Store,
+    StoreError, StoreWriter, WriterOptions,
 };
 
 use crate::errors::py_error;
@@ -32,6 +33,7 @@ fn to_py(e: StoreError) -> PyErr {
         StoreError::UnknownFeature { .. } => "UnknownFeatureError",
         StoreError::IndexOutOfRange { .. } => "GatherIndexError",
         StoreError::InvalidArgument { .. } => "InvalidArgumentError",
+        StoreError::ImageDecode { .. } => "ImageDecodeError",
         _ => "StoreError",
     };
     py_error(class, e.to_string())
@@ -62,7 +64,7 @@ impl StoreWriterCore {
     // One argument per Python keyword; a struct would only move the list elsewhere.
     #[allow(clippy::too_many_arguments)]
     #[new]
-    #[pyo3(signature = (path, features_json, shard_bytes, allow_nan, overwrite, allow_empty, fsync, stats = true))]
+    #[pyo3(signature = (path, features_json, shard_bytes, allow_nan, overwrite, allow_empty, fsync, stats = true, image_quality = 95))]
     fn new(
         py: Python<'_>,
         path: PathBuf,
@@ -73,6 +75,7 @@ impl StoreWriterCore {
         allow_empty: bool,
         fsync: bool,
         stats: bool,
+        image_quality: u8,
     ) -> PyResult<Self> {
         let schema = Schema::from_json(features_json).map_err(to_py)?;
         let opts = WriterOptions {
@@ -82,6 +85,7 @@ impl StoreWriterCore {
             allow_empty,
             fsync,
             stats,
+            image_quality,
         };
         let p = path.clone();
         let writer = py
@@ -94,14 +98,16 @@ impl StoreWriterCore {
     }
 
     /// `data`: `(name, dtype, shape, bytes)` per feature, `bytes` a 1-D uint8 view of the
-    /// C-contiguous array. Returns the new episode's index.
-    #[pyo3(signature = (task, instruction, data))]
+    /// C-contiguous array; `encoded`: `(name, frames)` per image feature given as T encoded
+    /// images (stored as they are). Returns the new episode's index.
+    #[pyo3(signature = (task, instruction, data, encoded = Vec::new()))]
     fn add_episode(
         &self,
         py: Python<'_>,
         task: &str,
         instruction: Option<&str>,
         data: Vec<(String, String, Vec<u64>, PyReadonlyArray1<'_, u8>)>,
+        encoded: Vec<(String, Vec<PyBackedBytes>)>,
     ) -> PyResult<u64> {
         let mut items = Vec::with_capacity(data.len());
         for (name, dtype, shape, bytes) in &data {
@@ -115,10 +121,22 @@ impl StoreWriterCore {
                 bytes: slice,
             });
         }
+        let frames: Vec<Vec<&[u8]>> = encoded
+            .iter()
+            .map(|(_, f)| f.iter().map(|b| &b[..]).collect())
+            .collect();
+        let images: Vec<EncodedFrames<'_>> = encoded
+            .iter()
+            .zip(&frames)
+            .map(|((name, _), frames)| EncodedFrames { name, frames })
+            .collect();
         // Lock only once the GIL is released: a thread blocked on the mutex while holding the
         // GIL would deadlock with the holder trying to re-acquire the GIL.
-        py.detach(|| self.lock()?.add_episode(task, instruction, &items))
-            .map_err(to_py)
+        py.detach(|| {
+            self.lock()?
+                .add_episode_with_images(task, instruction, &items, &images)
+        })
+        .map_err(to_py)
     }
 
     /// Flushes the last shard, writes the table and the manifest; returns the store path.
@@ -370,6 +388,19 @@ impl StoreCore {
             .map_err(to_py)
     }
 
+    /// The stored (encoded) bytes of image feature `feature` at global frame `index`.
+    fn read_encoded<'py>(
+        &self,
+        py: Python<'py>,
+        feature: &str,
+        index: i64,
+    ) -> PyResult<Bound<'py, PyBytes>> {
+        let store = &*self.inner;
+        let f = store.feature_index(feature).map_err(to_py)?;
+        let bytes = py.detach(|| store.read_encoded(f, index)).map_err(to_py)?;
+        Ok(PyBytes::new(py, &bytes))
+    }
+
     /// Full verification of this store's directory (checksums included); returns problems.
     fn verify(&self, py: Python<'_>) -> Vec<String> {
         let root = self.inner.path().to_path_buf();
@@ -377,6 +408,22 @@ impl StoreCore {
             .into_iter()
             .map(|e| e.to_string())
             .collect()
+    }
+
+    /// Decodes every image frame: `(frames decoded, problems)`; GIL released.
+    fn decode_check(&self, py: Python<'_>) -> PyResult<(u64, Vec<String>)> {
+        let store = &*self.inner;
+        let (frames, problems) = py.detach(|| store.decode_all()).map_err(to_py)?;
+        Ok((
+            frames,
+            problems.into_iter().map(|e| e.to_string()).collect(),
+        ))
+    }
+
+    /// Image features: `(encoded bytes, frames)` over the mapped shards; None otherwise.
+    fn encoded_bytes(&self, feature: &str) -> PyResult<Option<(u64, u64)>> {
+        let f = self.inner.feature_index(feature).map_err(to_py)?;
+        Ok(self.inner.encoded_bytes(f))
     }
 
     /// Bytes of one frame of `feature`.
@@ -433,6 +480,10 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add(
         "STORE_READ_VERSIONS",
         tempsample_core::store::READ_VERSIONS.to_vec(),
+    )?;
+    m.add(
+        "IMAGE_VECTOR_PATH",
+        tempsample_core::store::image_vector_path(),
     )?;
     m.add(
         "STORE_MAX_TASK_STATS_ELEMENTS",

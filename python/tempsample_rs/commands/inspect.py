@@ -83,11 +83,7 @@ def summarize(path: str) -> Dict[str, Any]:
         "tasks": rows,
         "imbalance_ratio": imbalance,
         "features": {
-            name: {
-                **spec,
-                "row_bytes": int(np.dtype(spec["dtype"]).itemsize * int(np.prod(spec["shape"]))),
-            }
-            for name, spec in store.features.items()
+            name: _feature_info(store, name, spec) for name, spec in store.features.items()
         },
         "shards": [
             {"file": s["file"], "num_frames": s["num_frames"], "num_bytes": s["num_bytes"]}
@@ -95,6 +91,20 @@ def summarize(path: str) -> Dict[str, Any]:
         ],
         "stats": stats,
     }
+
+
+def _feature_info(store: Any, name: str, spec: Dict[str, Any]) -> Dict[str, Any]:
+    """A feature's declaration plus its decoded bytes per frame (``row_bytes``); image
+    features also their stored (encoded) bytes per frame, on average over the store."""
+    info = {**spec, "row_bytes": int(np.prod(spec["shape"], dtype=np.int64))}
+    if spec["dtype"] != "image":
+        info["row_bytes"] *= int(np.dtype(spec["dtype"]).itemsize)
+        return info
+    encoded = store._core.encoded_bytes(name)
+    total, frames = encoded if encoded is not None else (0, 0)
+    info["encoded_bytes"] = int(total)
+    info["encoded_bytes_per_frame"] = float(total) / frames if frames else None
+    return info
 
 
 def _g(x: Optional[float]) -> str:
@@ -152,9 +162,16 @@ def _print(info: Dict[str, Any], all_shards: bool) -> None:
     print("\nfeatures")
     width = max(len(n) for n in info["features"])
     for name, f in info["features"].items():
-        print(
+        line = (
             f"  {name:<{width}}  {f['dtype']:<8} {str(f['shape']):<14} {f['row_bytes']:>8} B/frame"
         )
+        if f["dtype"] == "image":
+            per = f["encoded_bytes_per_frame"]
+            line += f" decoded, {f['encoding']}: " + ("n/a" if per is None else f"{per:,.0f}")
+            line += " B/frame stored"
+            if per:
+                line += f" ({f['row_bytes'] / per:.1f}x smaller)"
+        print(line)
     print("\nshards")
     shards = info["shards"]
     shown = shards if all_shards or len(shards) <= 8 else shards[:4] + shards[-2:]

@@ -119,6 +119,18 @@ pub enum StoreError {
     #[error("{path}: no episodes were added; a store needs at least one (pass allow_empty=True to write an empty store)")]
     Empty { path: PathBuf },
 
+    /// A stored image that does not decode (corrupt, truncated) or whose decoded shape is
+    /// not the declared one.
+    #[error("{path}: image feature {feature:?}, frame {frame} of episode {episode} (index {index}): {reason}")]
+    ImageDecode {
+        path: PathBuf,
+        feature: String,
+        episode: u64,
+        frame: u64,
+        index: u64,
+        reason: String,
+    },
+
     /// The writer was already committed or aborted.
     #[error("{path}: the writer is already {state}")]
     Closed { path: PathBuf, state: &'static str },

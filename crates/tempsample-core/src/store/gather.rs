@@ -1,14 +1,17 @@
 //! Gathering rows and windows of rows into caller-provided buffers.
 //!
 //! Every id (and episode hint) is validated first, so a bad id fails before a single byte of
-//! the output is touched; after that nothing can fail. Each id is then resolved to its
-//! episode and each requested feature is copied, chunk by chunk on the gather pool.
+//! the output is touched; after that only an image that does not decode can fail (the call
+//! then returns the error, and its outputs must not be used). Each id is then resolved to
+//! its episode and each requested feature is copied (image features: decoded), chunk by
+//! chunk on the gather pool.
 
 use std::sync::Arc;
 
 use rayon::prelude::*;
 
 use super::error::{Result, StoreError};
+use super::image::ImageSpec;
 use super::reader::{Shard, Store};
 use crate::parallel as pool;
 
@@ -147,8 +150,12 @@ impl Store {
         let b = index.len();
 
         let total: usize = requests.iter().map(|r| r.out.len()).sum();
+        // Decoding one image costs more than handing work to the pool.
+        let images = requests
+            .iter()
+            .any(|r| self.manifest.features.0[r.feature].is_image());
         let threads = match threads {
-            _ if total < PARALLEL_MIN_BYTES || b < 2 => 1,
+            _ if b < 2 || (!images && total < PARALLEL_MIN_BYTES) => 1,
             Some(t) => t.max(1),
             None => pool::default_threads(),
         };
@@ -174,8 +181,7 @@ impl Store {
             None
         };
         let Some(pool) = pool else {
-            self.gather_chunk(src, index, episode_index, &mut parts, meta);
-            return Ok(());
+            return self.gather_chunk(src, index, episode_index, &mut parts, meta);
         };
         // Split every output along B into the same chunks; each chunk is one task.
         let per = b.div_ceil((threads * 4).min(b));
@@ -212,15 +218,17 @@ impl Store {
             None => vec![None; n_chunks],
         };
         let tasks: Vec<_> = ids.zip(eps).zip(chunk_parts).zip(chunk_meta).collect();
-        pool.install(|| {
+        let results: Vec<Result<()>> = pool.install(|| {
             tasks
                 .into_par_iter()
                 .with_max_len(1)
-                .for_each(|(((ids, eps), mut parts), meta)| {
-                    self.gather_chunk(src, ids, eps, &mut parts, meta);
+                .map(|(((ids, eps), mut parts), meta)| {
+                    self.gather_chunk(src, ids, eps, &mut parts, meta)
                 })
+                .collect()
         });
-        Ok(())
+        // The first failing chunk in batch order, whichever thread finished first.
+        results.into_iter().collect()
     }
 
     fn check_requests(
@@ -367,7 +375,7 @@ impl Store {
         eps: Option<&[i64]>,
         parts: &mut [Part<'_>],
         meta: MetaPart<'_>,
-    ) {
+    ) -> Result<()> {
         let locs: Vec<Loc> = match eps {
             Some(e) => ids
                 .iter()
@@ -380,7 +388,9 @@ impl Store {
                 .collect(),
         };
         for p in parts.iter_mut() {
-            if p.deltas.is_none() {
+            if let Some(spec) = &self.manifest.features.0[p.feature].image {
+                self.decode_part(src, &locs, spec, p)?;
+            } else if p.deltas.is_none() {
                 // Consecutive ids mostly share a shard: look its tensor up only on a change.
                 let (row, mut shard, mut data) = (p.row, u32::MAX, &[][..]);
                 // No prefetches here: they measured no faster for single rows, whose copies
@@ -432,6 +442,152 @@ impl Store {
             out.iter_mut()
                 .zip(&locs)
                 .for_each(|(o, l)| *o = i64::from(l.task));
+        }
+        Ok(())
+    }
+
+    /// Decodes an image feature's frames (windows clamped and flagged as `copy_window` does)
+    /// into the part's output. A frame that repeats the one before it in the window (an
+    /// edge's padding) is copied instead of decoded again.
+    fn decode_part<S: Shards + ?Sized>(
+        &self,
+        src: &S,
+        locs: &[Loc],
+        spec: &ImageSpec,
+        p: &mut Part<'_>,
+    ) -> Result<()> {
+        let px = spec.pixel_bytes();
+        let deltas = p.deltas.unwrap_or(&[0]);
+        let t = deltas.len();
+        for (i, l) in locs.iter().enumerate() {
+            let s = src.shard(l.shard);
+            let last = (l.len - 1) as i64;
+            let frame = l.frame as i64;
+            let mut prev: Option<(u64, usize)> = None;
+            for (k, &d) in deltas.iter().enumerate() {
+                let want = frame.saturating_add(d);
+                let got = want.clamp(0, last);
+                if let Some(pad) = p.pad.as_deref_mut() {
+                    pad[i * t + k] = want != got;
+                }
+                let got = got as u64;
+                let slot = (i * t + k) * px;
+                match prev {
+                    Some((f, from)) if f == got => {
+                        p.out.copy_within(from..from + px, slot);
+                    }
+                    _ => {
+                        let fail = |reason: String| StoreError::ImageDecode {
+                            path: s.path.clone(),
+                            feature: self.manifest.features.0[p.feature].name.clone(),
+                            episode: l.episode as u64,
+                            frame: got,
+                            index: self.recs[l.episode].start + got,
+                            reason,
+                        };
+                        let bytes = encoded_frame(s, p.feature, l.base + got).map_err(fail)?;
+                        spec.decode_into(bytes, &mut p.out[slot..slot + px])
+                            .map_err(fail)?;
+                        prev = Some((got, slot));
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Decodes every stored frame of every image feature, on the pool: returns how many
+    /// frames were decoded and the ones that failed (in store order), each as the
+    /// [`StoreError::ImageDecode`] a gather of it would raise. Needs an eagerly opened store.
+    pub fn decode_all(&self) -> Result<(u64, Vec<StoreError>)> {
+        if self.lazy.is_some() {
+            return Err(StoreError::arg(
+                "store",
+                "decoding every frame needs a store opened with every shard (not lazily)",
+            ));
+        }
+        let images: Vec<(usize, ImageSpec)> = self
+            .manifest
+            .features
+            .0
+            .iter()
+            .enumerate()
+            .filter_map(|(i, f)| f.image.map(|spec| (i, spec)))
+            .collect();
+        if images.is_empty() || self.episodes.is_empty() {
+            return Ok((0, Vec::new()));
+        }
+        let check_episode = |ep: usize| {
+            let mut failed = Vec::new();
+            let first = self.recs[ep].start;
+            let l = self.loc(first, ep);
+            let s = &self.shards[l.shard as usize];
+            for (feature, spec) in &images {
+                let mut buf = vec![0u8; spec.pixel_bytes()];
+                for frame in 0..l.len {
+                    let decoded = encoded_frame(s, *feature, l.base + frame)
+                        .and_then(|bytes| spec.decode_into(bytes, &mut buf));
+                    if let Err(reason) = decoded {
+                        failed.push(StoreError::ImageDecode {
+                            path: s.path.clone(),
+                            feature: self.manifest.features.0[*feature].name.clone(),
+                            episode: ep as u64,
+                            frame,
+                            index: first + frame,
+                            reason,
+                        });
+                    }
+                }
+            }
+            failed
+        };
+        let n = self.episodes.len();
+        let per_episode: Vec<Vec<StoreError>> = match pool::pool(pool::default_threads()) {
+            Some(p) if n > 1 => p.install(|| (0..n).into_par_iter().map(check_episode).collect()),
+            _ => (0..n).map(check_episode).collect(),
+        };
+        let frames = self.num_frames() * images.len() as u64;
+        Ok((frames, per_episode.into_iter().flatten().collect()))
+    }
+
+    /// The stored (encoded) bytes of image feature `feature` at global frame `index`.
+    pub fn read_encoded(&self, feature: usize, index: i64) -> Result<Vec<u8>> {
+        let f = self.manifest.features.0.get(feature).ok_or_else(|| {
+            StoreError::arg(
+                "feature",
+                format!(
+                    "feature number {feature} of {}",
+                    self.manifest.features.0.len()
+                ),
+            )
+        })?;
+        if !f.is_image() {
+            return Err(StoreError::arg(
+                "feature",
+                format!(
+                    "{:?} is a {} feature; read_encoded reads image features",
+                    f.name, f.dtype
+                ),
+            ));
+        }
+        self.validate(&[index], None)?;
+        let id = index as u64;
+        let l = self.loc(id, self.episode_of(id));
+        let read = |s: &Shard| {
+            encoded_frame(s, feature, l.base + l.frame)
+                .map(<[u8]>::to_vec)
+                .map_err(|reason| StoreError::ImageDecode {
+                    path: s.path.clone(),
+                    feature: f.name.clone(),
+                    episode: l.episode as u64,
+                    frame: l.frame,
+                    index: id,
+                    reason,
+                })
+        };
+        match &self.lazy {
+            None => read(&self.shards[l.shard as usize]),
+            Some(_) => read(&self.pin_shard(l.shard as usize)?.0),
         }
     }
 
@@ -517,4 +673,27 @@ fn row_slice(s: &Shard, row_bytes: u64, feature: usize, row: u64, rows: usize) -
     let rb = row_bytes as usize;
     let at = s.offsets[feature] as usize + row as usize * rb;
     &map[at..at + rows * rb]
+}
+
+/// The encoded bytes of row `row` of image feature `feature` in shard `s`. The offsets were
+/// checked when the shard was opened; they are checked again here (two comparisons), so a
+/// file changed underneath the map yields an error instead of a panic.
+fn encoded_frame(s: &Shard, feature: usize, row: u64) -> std::result::Result<&[u8], String> {
+    let map = s.map.as_ref().expect("open checked every shard");
+    let span = &s.spans[feature];
+    let at = span.image_offsets as usize + row as usize * 8;
+    let read = |at: usize| {
+        map.get(at..at + 8)
+            .map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")))
+    };
+    match (read(at), read(at + 8)) {
+        (Some(begin), Some(end)) if begin < end && end <= span.blob_bytes => {
+            let base = span.data as usize;
+            Ok(&map[base + begin as usize..base + end as usize])
+        }
+        (begin, end) => Err(format!(
+            "stored offsets [{begin:?}, {end:?}) do not delimit a frame in a blob of {} bytes",
+            span.blob_bytes
+        )),
+    }
 }

@@ -9,15 +9,19 @@ use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
 use super::dtype::DType;
 use super::error::{Result, StoreError};
+use super::image::ImageSpec;
 use super::table;
 
 /// Value of the manifest's `format` field.
 pub const FORMAT_NAME: &str = "tempsample-store";
 /// The manifest version this library writes. Version 2 is version 1 plus the optional
-/// `stats` entry (`stats.json`); both are read.
-pub const FORMAT_VERSION: u32 = 2;
+/// `stats` entry (`stats.json`); version 3 adds image features (`"dtype": "image"`). All
+/// three are read.
+pub const FORMAT_VERSION: u32 = 3;
 /// Manifest versions this library reads.
-pub const READ_VERSIONS: [u32; 2] = [1, 2];
+pub const READ_VERSIONS: [u32; 3] = [1, 2, 3];
+/// Suffix of the offsets tensor that accompanies an image feature's blob in each shard.
+pub const IMAGE_OFFSETS_SUFFIX: &str = "#offsets";
 /// Version of the `episodes.bin` layout (unchanged since format version 1).
 pub const TABLE_VERSION: u32 = 1;
 /// Largest `manifest.json` we read: a store with 100,000 shards has a manifest of ~15 MB.
@@ -33,6 +37,9 @@ pub fn shard_file_name(i: usize) -> String {
 }
 
 /// One feature: element type and per-frame shape, as in LeRobot's `info.json`.
+///
+/// An image feature (`"dtype": "image"`) has `dtype` `U8` and `shape` `[H, W, C]`: what a
+/// gather decodes it into. Its frames are stored encoded (see [`ImageSpec`]).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Feature {
     pub name: String,
@@ -40,9 +47,29 @@ pub struct Feature {
     pub shape: Vec<u64>,
     /// LeRobot's optional `names` annotation, kept verbatim.
     pub names: Option<serde_json::Value>,
+    /// `Some` for an image feature.
+    pub image: Option<ImageSpec>,
 }
 
 impl Feature {
+    pub fn is_image(&self) -> bool {
+        self.image.is_some()
+    }
+
+    /// The manifest's dtype spelling (`"image"` for image features).
+    pub fn dtype_name(&self) -> &'static str {
+        if self.is_image() {
+            "image"
+        } else {
+            self.dtype.name()
+        }
+    }
+
+    /// Name of the offsets tensor of an image feature in a shard.
+    pub fn offsets_tensor_name(&self) -> String {
+        format!("{}{IMAGE_OFFSETS_SUFFIX}", self.name)
+    }
+
     /// Elements per frame.
     pub fn elements(&self) -> u64 {
         self.shape.iter().product()
@@ -61,6 +88,9 @@ struct FeatureJson {
     shape: Vec<serde_json::Value>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     names: Option<serde_json::Value>,
+    /// Image features only: `"jpeg"` or `"png"`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    encoding: Option<String>,
 }
 
 /// The feature schema in declaration order (JSON objects keep their order on disk, and the
@@ -107,16 +137,31 @@ impl Schema {
     pub fn frame_bytes(&self) -> u64 {
         self.0.iter().map(Feature::row_bytes).sum()
     }
+
+    pub fn has_images(&self) -> bool {
+        self.0.iter().any(Feature::is_image)
+    }
 }
 
 fn parse_feature(name: &str, raw: FeatureJson) -> std::result::Result<Feature, String> {
-    let dtype = DType::from_name(&raw.dtype).ok_or_else(|| {
-        format!(
-            "dtype {:?} is not supported; use one of {}",
-            raw.dtype,
-            DType::all_names()
-        )
-    })?;
+    let is_image = raw.dtype == "image";
+    let dtype = if is_image {
+        DType::U8
+    } else {
+        DType::from_name(&raw.dtype).ok_or_else(|| {
+            format!(
+                "dtype {:?} is not supported; use one of {}, or \"image\" with an \"encoding\"",
+                raw.dtype,
+                DType::all_names()
+            )
+        })?
+    };
+    if !is_image && raw.encoding.is_some() {
+        return Err(format!(
+            "\"encoding\" is only for image features (\"dtype\": \"image\"), this one has dtype {:?}",
+            raw.dtype
+        ));
+    }
     let mut shape = Vec::with_capacity(raw.shape.len());
     for dim in &raw.shape {
         match dim.as_u64() {
@@ -140,11 +185,26 @@ fn parse_feature(name: &str, raw: FeatureJson) -> std::result::Result<Feature, S
     if name.starts_with("__") {
         return Err("feature names starting with '__' are reserved by safetensors".into());
     }
+    if name.ends_with(IMAGE_OFFSETS_SUFFIX) {
+        return Err(format!(
+            "feature names ending in {IMAGE_OFFSETS_SUFFIX:?} are reserved for the offsets of image features"
+        ));
+    }
+    let image = if is_image {
+        let encoding = raw
+            .encoding
+            .as_deref()
+            .ok_or("an image feature needs \"encoding\": \"jpeg\" or \"png\"")?;
+        Some(ImageSpec::new(encoding, &shape)?)
+    } else {
+        None
+    };
     Ok(Feature {
         name: name.to_string(),
         dtype,
         shape,
         names: raw.names,
+        image,
     })
 }
 
@@ -153,9 +213,10 @@ impl Serialize for Schema {
         let mut map = serializer.serialize_map(Some(self.0.len()))?;
         for f in &self.0 {
             let raw = FeatureJson {
-                dtype: f.dtype.name().to_string(),
+                dtype: f.dtype_name().to_string(),
                 shape: f.shape.iter().map(|&d| d.into()).collect(),
                 names: f.names.clone(),
+                encoding: f.image.map(|i| i.encoding.name().to_string()),
             };
             map.serialize_entry(&f.name, &raw)?;
         }
@@ -408,6 +469,15 @@ impl Manifest {
                 self.episodes.num_episodes,
                 want_table.map_or("too many".into(), |b| b.to_string())
             ));
+        }
+        if let Some(f) = self.features.0.iter().find(|f| f.is_image()) {
+            if self.version < 3 {
+                return bad(format!(
+                    "feature {:?} is an image feature, which needs format version 3; the manifest \
+                     says version {}",
+                    f.name, self.version
+                ));
+            }
         }
         if let Some(st) = &self.stats {
             if self.version < 2 {

@@ -14,7 +14,7 @@ use super::fsutil::hash_file;
 use super::manifest::{
     confine, Manifest, Schema, ShardEntry, LOCK_FILE, MANIFEST_FILE, MAX_MANIFEST_BYTES, SHARDS_DIR,
 };
-use super::safetensors::{check_header, header_len};
+use super::safetensors::{check_header, check_image_offsets, header_len, FeatureSpan};
 use super::table::{self, Episode};
 use crate::parallel as pool;
 
@@ -54,8 +54,11 @@ pub(crate) struct Shard {
     pub(crate) path: PathBuf,
     /// `None` only inside `verify` for a shard that failed its checks.
     pub(crate) map: Option<Mmap>,
-    /// Absolute byte offset of each feature's data (schema order).
+    /// Absolute byte offset of each feature's data (schema order): rows, or an image
+    /// feature's blob.
     pub(crate) offsets: Vec<u64>,
+    /// Where each feature's data lies, image offsets included (schema order).
+    pub(crate) spans: Vec<FeatureSpan>,
 }
 
 /// Shards of a store opened with [`Store::open_lazy`]: each is mapped on first use (or by
@@ -253,6 +256,7 @@ impl Store {
                         path: path.clone(),
                         map: None,
                         offsets: Vec::new(),
+                        spans: Vec::new(),
                     });
                     (path, placeholder)
                 })
@@ -278,6 +282,7 @@ impl Store {
                             path,
                             map: None,
                             offsets: Vec::new(),
+                            spans: Vec::new(),
                         });
                     }
                     None => return Err(e),
@@ -537,6 +542,32 @@ impl Store {
         self.row_bytes[feature]
     }
 
+    /// Bytes of the encoded frames of image feature `feature` over the shards mapped now
+    /// (every shard of an eager store) and the frames they hold; `None` for a numeric feature.
+    pub fn encoded_bytes(&self, feature: usize) -> Option<(u64, u64)> {
+        if !self.manifest.features.0.get(feature)?.is_image() {
+            return None;
+        }
+        let mut total = (0u64, 0u64);
+        let mut add = |shard: usize, s: &Shard| {
+            if let Some(span) = s.spans.get(feature) {
+                total.0 += span.blob_bytes;
+                total.1 += self.shard_frames[shard];
+            }
+        };
+        match &self.lazy {
+            None => self.shards.iter().enumerate().for_each(|(i, s)| add(i, s)),
+            Some(l) => {
+                for (i, slot) in l.slots.iter().enumerate() {
+                    if let Some(s) = lock_slot(slot).as_ref() {
+                        add(i, s);
+                    }
+                }
+            }
+        }
+        Some(total)
+    }
+
     /// Resolves a feature name, or names the ones that exist.
     pub fn feature_index(&self, name: &str) -> Result<usize> {
         self.manifest
@@ -729,7 +760,7 @@ fn open_shard(
         file.read_exact_at(&mut head, 0)
             .map_err(|e| StoreError::io(path, "read", e))?;
     }
-    let offsets = check_header(path, &head[8..8 + n], schema, num_frames, len)?;
+    let spans = check_header(path, &head[8..8 + n], schema, num_frames, len)?;
     // SAFETY: the map is read-only and the store is immutable by contract. We checked the
     // size just now, so every offset we read is inside the file as it is; a file truncated
     // by someone else *after* this point would raise SIGBUS on access (documented in
@@ -744,10 +775,20 @@ fn open_shard(
         map.advise(h)
             .map_err(|e| StoreError::io(path, "madvise", e))?;
     }
+    // Image offsets are data, not header: check them all now (8 bytes a frame, read once),
+    // so that a gather can slice every frame's bytes without a bounds failure.
+    for (f, span) in schema.0.iter().zip(&spans) {
+        if f.is_image() {
+            let at = span.image_offsets as usize;
+            let raw = &map[at..at + (num_frames as usize + 1) * 8];
+            check_image_offsets(path, &f.name, raw, span.blob_bytes)?;
+        }
+    }
     Ok(Shard {
         path: path.into(),
         map: Some(map),
-        offsets,
+        offsets: spans.iter().map(|s| s.data).collect(),
+        spans,
     })
 }
 

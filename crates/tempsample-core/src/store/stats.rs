@@ -15,7 +15,8 @@
 use serde_json::{json, Map, Value};
 
 use super::dtype::DType;
-use super::manifest::{Schema, Task};
+use super::image::ImageSpec;
+use super::manifest::{Feature, Schema, Task};
 
 /// Value of `stats.json`'s `format` field.
 pub const STATS_FORMAT: &str = "tempsample-stats";
@@ -132,6 +133,28 @@ impl Moments {
             min: vec![f64::INFINITY; elements],
             max: vec![f64::NEG_INFINITY; elements],
         }
+    }
+
+    /// Per-channel moments of `frames` sampled image frames whose (downsampled) pixels are
+    /// `pixels` (HWC, `channels` values per pixel), scaled to [0, 1] as LeRobot does (pixel
+    /// / 255). `count` is the number of frames and `m2` is per pixel of a frame, so merging
+    /// episodes with [`merge`](Self::merge) weights every sampled frame equally and `std` is
+    /// the population std over all sampled pixels.
+    pub fn of_image_pixels(pixels: &[u8], channels: usize, frames: u64) -> Moments {
+        let n_pixels = pixels.len() / channels.max(1);
+        let mut m = Moments::of_rows(DType::U8, pixels, n_pixels as u64, channels);
+        if frames == 0 || n_pixels == 0 {
+            return Moments::empty(channels);
+        }
+        let per_frame = n_pixels as f64 / frames as f64;
+        for v in m.mean.iter_mut().chain(&mut m.min).chain(&mut m.max) {
+            *v /= 255.0;
+        }
+        for v in &mut m.m2 {
+            *v /= 255.0 * 255.0 * per_frame;
+        }
+        m.count = frames;
+        m
     }
 
     /// Exact moments of `frames` rows of `elements` values each.
@@ -402,6 +425,75 @@ fn narrow_moments<U: Narrow, const W: usize>(
     m
 }
 
+/// The frames of an episode of `len` frames whose pixels enter an image feature's
+/// statistics: LeRobot's `sample_indices` (`compute_stats.py`): `n = max(min(len, 100),
+/// min(int(len^0.75), 10000))` frames evenly spaced over the episode, rounded to the nearest
+/// frame (numpy rounds halves to even, as here).
+pub fn image_stats_frames(len: u64) -> Vec<u64> {
+    if len == 0 {
+        return Vec::new();
+    }
+    let floor = len.min(100);
+    let n = floor.max(((len as f64).powf(0.75) as u64).min(10_000));
+    if n == 1 {
+        return vec![0];
+    }
+    let step = (len - 1) as f64 / (n - 1) as f64;
+    (0..n)
+        .map(|i| {
+            let x = if i == n - 1 {
+                (len - 1) as f64
+            } else {
+                i as f64 * step
+            };
+            let r = x.round_ties_even();
+            r as u64
+        })
+        .collect()
+}
+
+/// LeRobot's `auto_downsample_height_width`: images whose longer side is 300 or more are
+/// strided by `int(longer side / 150)` in both directions before their statistics are taken.
+pub fn image_stats_stride(spec: &ImageSpec) -> usize {
+    let (h, w) = (spec.height as usize, spec.width as usize);
+    if h.max(w) < 300 {
+        1
+    } else if w > h {
+        w / 150
+    } else {
+        h / 150
+    }
+}
+
+/// Appends the pixels of one decoded frame (HWC) that enter the statistics to `out`.
+pub fn push_stats_pixels(spec: &ImageSpec, frame: &[u8], out: &mut Vec<u8>) {
+    let stride = image_stats_stride(spec);
+    let (h, w, c) = (
+        spec.height as usize,
+        spec.width as usize,
+        usize::from(spec.channels),
+    );
+    if stride == 1 {
+        out.extend_from_slice(frame);
+        return;
+    }
+    for y in (0..h).step_by(stride) {
+        let row = &frame[y * w * c..(y + 1) * w * c];
+        for x in (0..w).step_by(stride) {
+            out.extend_from_slice(&row[x * c..(x + 1) * c]);
+        }
+    }
+}
+
+/// Shape of a feature's statistics: the feature's shape, or `[C, 1, 1]` for an image
+/// feature (per channel, LeRobot's layout).
+pub fn stats_shape(f: &Feature) -> Vec<u64> {
+    match &f.image {
+        Some(spec) => vec![u64::from(spec.channels), 1, 1],
+        None => f.shape.clone(),
+    }
+}
+
 /// The writer's running statistics: overall per feature, and per task for small features.
 #[derive(Clone, Debug)]
 pub struct StatsAccumulator {
@@ -409,15 +501,21 @@ pub struct StatsAccumulator {
     /// `[task][feature]`; `None` for features over [`MAX_TASK_STATS_ELEMENTS`].
     per_task: Vec<Vec<Option<Moments>>>,
     elements: Vec<usize>,
+    frames: u64,
 }
 
 impl StatsAccumulator {
     pub fn new(schema: &Schema) -> StatsAccumulator {
-        let elements: Vec<usize> = schema.0.iter().map(|f| f.elements() as usize).collect();
+        let elements: Vec<usize> = schema
+            .0
+            .iter()
+            .map(|f| stats_shape(f).iter().product::<u64>() as usize)
+            .collect();
         StatsAccumulator {
             overall: elements.iter().map(|&e| Moments::empty(e)).collect(),
             per_task: Vec::new(),
             elements,
+            frames: 0,
         }
     }
 
@@ -426,19 +524,27 @@ impl StatsAccumulator {
     }
 
     /// Moments of one episode's features (schema order), to be [`add`](Self::add)ed once the
-    /// episode is accepted.
+    /// episode is accepted. For an image feature `data` holds the pixels of the frames
+    /// [`image_stats_frames`] picks, each reduced by [`push_stats_pixels`].
     pub fn episode(&self, schema: &Schema, frames: u64, data: &[&[u8]]) -> Vec<Moments> {
         schema
             .0
             .iter()
             .zip(data)
             .zip(&self.elements)
-            .map(|((f, bytes), &e)| Moments::of_rows(f.dtype, bytes, frames, e))
+            .map(|((f, bytes), &e)| match &f.image {
+                Some(_) => {
+                    let sampled = image_stats_frames(frames).len() as u64;
+                    Moments::of_image_pixels(bytes, e, sampled)
+                }
+                None => Moments::of_rows(f.dtype, bytes, frames, e),
+            })
             .collect()
     }
 
     /// Adds an episode's moments to its task's and to the overall statistics.
-    pub fn add(&mut self, task: u32, episode: &[Moments]) {
+    pub fn add(&mut self, task: u32, frames: u64, episode: &[Moments]) {
+        self.frames += frames;
         let task = task as usize;
         while self.per_task.len() <= task {
             let row = self
@@ -462,7 +568,7 @@ impl StatsAccumulator {
             let mut map = Map::new();
             for (f, m) in schema.0.iter().zip(moments) {
                 if let Some(m) = m {
-                    map.insert(f.name.clone(), m.to_json(&f.shape));
+                    map.insert(f.name.clone(), m.to_json(&stats_shape(f)));
                 }
             }
             Value::Object(map)
@@ -476,7 +582,7 @@ impl StatsAccumulator {
             };
             per_task.insert(t.name.clone(), feature_map(&row));
         }
-        let count: u64 = self.overall.first().map_or(0, |m| m.count);
+        let count = self.frames;
         json!({
             "format": STATS_FORMAT,
             "version": STATS_VERSION,

@@ -1,20 +1,29 @@
 //! Writing a store: episodes are appended to an in-memory shard buffer that is flushed to a
 //! safetensors file whenever it reaches `shard_bytes`; the manifest is written last.
+//!
+//! Image features are buffered encoded: frames given as pixels are encoded here (JPEG at
+//! `image_quality`, PNG lossless), frames given encoded are stored as they are after a check
+//! of their headers.
 
+use std::borrow::Cow;
 use std::collections::HashMap;
 use std::fs;
 use std::path::{Path, PathBuf};
 
+use rayon::prelude::*;
+
 use super::dtype::DType;
 use super::error::{Result, StoreError};
 use super::fsutil::{fsync_dir, tmp_path, write_atomic, WriterLock};
+use super::image::ImageSpec;
 use super::manifest::{
-    shard_file_name, EpisodeTableEntry, Manifest, Schema, ShardEntry, StatsEntry, Task, Totals,
-    EPISODES_FILE, FORMAT_NAME, FORMAT_VERSION, LOCK_FILE, MANIFEST_FILE, SHARDS_DIR,
+    shard_file_name, EpisodeTableEntry, Feature, Manifest, Schema, ShardEntry, StatsEntry, Task,
+    Totals, EPISODES_FILE, FORMAT_NAME, FORMAT_VERSION, LOCK_FILE, MANIFEST_FILE, SHARDS_DIR,
 };
-use super::safetensors::{encode_header, layout_order};
-use super::stats::{StatsAccumulator, STATS_FILE};
+use super::safetensors::{encode_header, shard_tensors, TensorRole};
+use super::stats::{image_stats_frames, push_stats_pixels, StatsAccumulator, STATS_FILE};
 use super::table::{self, Episode};
+use crate::parallel as pool;
 
 /// Writer settings; see [`StoreWriter::create`].
 #[derive(Clone, Debug)]
@@ -32,6 +41,8 @@ pub struct WriterOptions {
     pub fsync: bool,
     /// Compute per-feature statistics while writing and store them as `stats.json`.
     pub stats: bool,
+    /// JPEG quality (1..=100) for image frames the writer encodes.
+    pub image_quality: u8,
 }
 
 impl Default for WriterOptions {
@@ -43,6 +54,7 @@ impl Default for WriterOptions {
             allow_empty: false,
             fsync: true,
             stats: true,
+            image_quality: 95,
         }
     }
 }
@@ -55,6 +67,37 @@ pub struct EpisodeData<'a> {
     /// Full array shape, `[T, *feature_shape]`.
     pub shape: &'a [u64],
     pub bytes: &'a [u8],
+}
+
+/// One image feature's frames for `add_episode_with_images`, already encoded (JPEG or PNG
+/// bytes, one per frame): stored as they are, after their headers are checked.
+#[derive(Clone, Copy, Debug)]
+pub struct EncodedFrames<'a> {
+    pub name: &'a str,
+    pub frames: &'a [&'a [u8]],
+}
+
+/// A feature's input after validation.
+#[derive(Clone, Copy)]
+enum Input<'a> {
+    Array(EpisodeData<'a>),
+    Encoded(EncodedFrames<'a>),
+}
+
+impl Input<'_> {
+    fn frames(&self) -> u64 {
+        match self {
+            Input::Array(d) => d.shape[0],
+            Input::Encoded(e) => e.frames.len() as u64,
+        }
+    }
+}
+
+/// Frames of one episode's image feature, encoded, ready to buffer.
+struct ImageFrames<'a> {
+    frames: Vec<Cow<'a, [u8]>>,
+    /// Decoded pixels of the frames that enter the statistics (empty without statistics).
+    stats_pixels: Vec<u8>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -75,7 +118,12 @@ pub struct StoreWriter {
     task_ids: HashMap<String, u32>,
     episodes: Vec<Episode>,
     shards: Vec<ShardEntry>,
+    /// Per feature: rows (numeric) or encoded frames back to back (image).
     bufs: Vec<Vec<u8>>,
+    /// Per image feature: where each buffered frame ends in its blob (empty otherwise).
+    ends: Vec<Vec<u64>>,
+    /// Bytes the buffered shard will hold (rows, blobs and offsets), header excluded.
+    buf_bytes: u64,
     buf_frames: u64,
     total_frames: u64,
     stats: Option<StatsAccumulator>,
@@ -117,6 +165,12 @@ impl StoreWriter {
         if opts.shard_bytes == 0 {
             return Err(StoreError::arg("shard_bytes", "must be > 0"));
         }
+        if !(1..=100).contains(&opts.image_quality) {
+            return Err(StoreError::arg(
+                "image_quality",
+                format!("must be 1..=100, got {}", opts.image_quality),
+            ));
+        }
         if root.exists() && !root.is_dir() {
             return Err(StoreError::Exists {
                 path: root,
@@ -140,6 +194,8 @@ impl StoreWriter {
             root,
             stats,
             bufs: vec![Vec::new(); schema.0.len()],
+            ends: vec![Vec::new(); schema.0.len()],
+            buf_bytes: 0,
             schema,
             opts,
             lock: Some(lock),
@@ -266,16 +322,32 @@ impl StoreWriter {
     /// Validates one episode against the schema and appends it; returns its `episode_index`.
     ///
     /// Nothing is written when validation fails, so the caller may skip the episode and go on.
+    /// An image feature's `data` entry holds its pixels (`uint8 [T, H, W, C]`), which the
+    /// writer encodes; [`add_episode_with_images`](Self::add_episode_with_images) also takes
+    /// frames already encoded.
     pub fn add_episode(
         &mut self,
         task: &str,
         instruction: Option<&str>,
         data: &[EpisodeData<'_>],
     ) -> Result<u64> {
+        self.add_episode_with_images(task, instruction, data, &[])
+    }
+
+    /// [`add_episode`](Self::add_episode) where image features may also come as `encoded`
+    /// frames (each feature in exactly one of `data` and `encoded`).
+    pub fn add_episode_with_images(
+        &mut self,
+        task: &str,
+        instruction: Option<&str>,
+        data: &[EpisodeData<'_>],
+        encoded: &[EncodedFrames<'_>],
+    ) -> Result<u64> {
         self.check_open()?;
         let episode = self.episodes.len() as u64;
-        let ordered = self.validate(episode, task, data)?;
-        let frames = ordered[0].shape[0];
+        let ordered = self.validate(episode, task, data, encoded)?;
+        let frames = ordered[0].frames();
+        let images = self.prepare_images(episode, task, &ordered)?;
 
         let task_id = match self.task_ids.get(task) {
             Some(&id) => {
@@ -314,17 +386,44 @@ impl StoreWriter {
         };
 
         let moments = self.stats.as_ref().map(|acc| {
-            let bytes: Vec<&[u8]> = ordered.iter().map(|d| d.bytes).collect();
+            let bytes: Vec<&[u8]> = ordered
+                .iter()
+                .zip(&images)
+                .map(|(d, img)| match (d, img) {
+                    (_, Some(img)) => &img.stats_pixels[..],
+                    (Input::Array(d), None) => d.bytes,
+                    (Input::Encoded(_), None) => unreachable!("validated: encoded means image"),
+                })
+                .collect();
             acc.episode(&self.schema, frames, &bytes)
         });
-        let episode_bytes = frames * self.schema.frame_bytes();
-        let buffered = self.buf_frames * self.schema.frame_bytes();
-        if self.buf_frames > 0 && buffered + episode_bytes > self.opts.shard_bytes {
+        let episode_bytes: u64 = ordered
+            .iter()
+            .zip(&images)
+            .map(|(d, img)| match (d, img) {
+                (_, Some(img)) => {
+                    img.frames.iter().map(|f| f.len() as u64).sum::<u64>() + 8 * frames
+                }
+                (Input::Array(d), None) => d.bytes.len() as u64,
+                (Input::Encoded(_), None) => 0,
+            })
+            .sum();
+        if self.buf_frames > 0 && self.buf_bytes + episode_bytes > self.opts.shard_bytes {
             self.flush_shard()?;
         }
-        for (buf, d) in self.bufs.iter_mut().zip(&ordered) {
-            buf.extend_from_slice(d.bytes);
+        for (i, (d, img)) in ordered.iter().zip(&images).enumerate() {
+            match (d, img) {
+                (_, Some(img)) => {
+                    for f in &img.frames {
+                        self.bufs[i].extend_from_slice(f);
+                        self.ends[i].push(self.bufs[i].len() as u64);
+                    }
+                }
+                (Input::Array(d), None) => self.bufs[i].extend_from_slice(d.bytes),
+                (Input::Encoded(_), None) => {}
+            }
         }
+        self.buf_bytes += episode_bytes;
         let shard = u32::try_from(self.shards.len())
             .map_err(|_| StoreError::arg("shard_bytes", "too many shards"))?;
         self.episodes.push(Episode {
@@ -336,54 +435,155 @@ impl StoreWriter {
         self.buf_frames += frames;
         self.total_frames += frames;
         if let (Some(acc), Some(m)) = (&mut self.stats, &moments) {
-            acc.add(task_id, m);
+            acc.add(task_id, frames, m);
         }
-        if self.buf_frames * self.schema.frame_bytes() >= self.opts.shard_bytes {
+        if self.buf_bytes >= self.opts.shard_bytes {
             self.flush_shard()?;
         }
         Ok(episode)
     }
 
-    /// Checks names, dtypes, shapes, lengths and finiteness; returns the data in schema order.
+    /// Encodes the pixel frames of image features (on the pool) and collects the pixels of
+    /// the frames that enter the statistics (decoding those of encoded frames). `None` for
+    /// numeric features. Fails, before anything is buffered, on a frame that does not
+    /// encode or (statistics only) decode.
+    fn prepare_images<'a>(
+        &self,
+        episode: u64,
+        task: &str,
+        ordered: &[Input<'a>],
+    ) -> Result<Vec<Option<ImageFrames<'a>>>> {
+        let mut out = Vec::with_capacity(ordered.len());
+        for (f, d) in self.schema.0.iter().zip(ordered) {
+            let Some(spec) = f.image else {
+                out.push(None);
+                continue;
+            };
+            let frame_err = |frame: usize, reason: String| StoreError::Schema {
+                episode,
+                task: format!(" (task {task:?})"),
+                feature: f.name.clone(),
+                reason: format!("frame {frame}: {reason}"),
+            };
+            let px = spec.pixel_bytes();
+            let frames: Vec<Cow<'a, [u8]>> = match d {
+                Input::Encoded(e) => e.frames.iter().map(|b| Cow::Borrowed(*b)).collect(),
+                Input::Array(d) => {
+                    let quality = self.opts.image_quality;
+                    let encoded = map_frames(d.shape[0] as usize, d.bytes.len(), |j| {
+                        spec.encode(&d.bytes[j * px..(j + 1) * px], quality)
+                    });
+                    let mut frames = Vec::with_capacity(encoded.len());
+                    for (j, e) in encoded.into_iter().enumerate() {
+                        frames.push(Cow::Owned(e.map_err(|r| frame_err(j, r))?));
+                    }
+                    frames
+                }
+            };
+            let mut stats_pixels = Vec::new();
+            if self.stats.is_some() {
+                let picks = image_stats_frames(frames.len() as u64);
+                let decoded: Vec<std::result::Result<Cow<'_, [u8]>, String>> = match d {
+                    Input::Array(d) => picks
+                        .iter()
+                        .map(|&j| Ok(Cow::Borrowed(&d.bytes[j as usize * px..][..px])))
+                        .collect(),
+                    Input::Encoded(_) => map_frames(picks.len(), picks.len() * px, |k| {
+                        let mut buf = vec![0u8; px];
+                        spec.decode_into(&frames[picks[k] as usize], &mut buf)
+                            .map(|()| Cow::Owned(buf))
+                    }),
+                };
+                for (&j, p) in picks.iter().zip(decoded) {
+                    let p =
+                        p.map_err(|r| frame_err(j as usize, format!("does not decode ({r})")))?;
+                    push_stats_pixels(&spec, &p, &mut stats_pixels);
+                }
+            }
+            out.push(Some(ImageFrames {
+                frames,
+                stats_pixels,
+            }));
+        }
+        Ok(out)
+    }
+
+    /// Checks names, dtypes, shapes, lengths, finiteness and image headers; returns the data
+    /// in schema order.
     fn validate<'a>(
         &self,
         episode: u64,
         task: &str,
         data: &[EpisodeData<'a>],
-    ) -> Result<Vec<EpisodeData<'a>>> {
+        encoded: &[EncodedFrames<'a>],
+    ) -> Result<Vec<Input<'a>>> {
         let err = |feature: &str, reason: String| StoreError::Schema {
             episode,
             task: format!(" (task {task:?})"),
             feature: feature.to_string(),
             reason,
         };
-        for (i, d) in data.iter().enumerate() {
-            if self.schema.get(d.name).is_none() {
+        let names: Vec<&str> = data
+            .iter()
+            .map(|d| d.name)
+            .chain(encoded.iter().map(|e| e.name))
+            .collect();
+        for (i, &name) in names.iter().enumerate() {
+            if self.schema.get(name).is_none() {
                 return Err(err(
-                    d.name,
+                    name,
                     format!(
                         "not in the store's schema (declared: {})",
                         self.schema.names().join(", ")
                     ),
                 ));
             }
-            if data[..i].iter().any(|o| o.name == d.name) {
-                return Err(err(d.name, "given twice".into()));
+            if names[..i].contains(&name) {
+                return Err(err(name, "given twice".into()));
             }
         }
         let mut ordered = Vec::with_capacity(self.schema.0.len());
         let mut frames: Option<(u64, &str)> = None;
         for f in &self.schema.0 {
+            if let Some(e) = encoded.iter().find(|e| e.name == f.name) {
+                let t = self.check_encoded(f, e, &err)?;
+                match frames {
+                    Some((t0, first)) if t0 != t => {
+                        return Err(err(
+                            &f.name,
+                            format!("has {t} frames but feature {first:?} has {t0}; all features need the same T"),
+                        ))
+                    }
+                    None => frames = Some((t, &f.name)),
+                    _ => {}
+                }
+                ordered.push(Input::Encoded(*e));
+                continue;
+            }
             let Some(d) = data.iter().find(|d| d.name == f.name) else {
-                let given: Vec<&str> = data.iter().map(|d| d.name).collect();
                 return Err(err(
                     &f.name,
                     format!(
                         "missing from the episode data (given: {})",
-                        given.join(", ")
+                        names.join(", ")
                     ),
                 ));
             };
+            if f.is_image() && d.dtype != DType::U8 {
+                return Err(err(
+                    &f.name,
+                    format!(
+                        "dtype is {}; an image feature takes uint8 pixels [T, {}] or T encoded \
+                         images (bytes)",
+                        d.dtype,
+                        f.shape
+                            .iter()
+                            .map(u64::to_string)
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    ),
+                ));
+            }
             if d.dtype != f.dtype {
                 return Err(err(
                     &f.name,
@@ -445,9 +645,42 @@ impl StoreWriter {
                     ));
                 }
             }
-            ordered.push(*d);
+            ordered.push(Input::Array(*d));
         }
         Ok(ordered)
+    }
+
+    /// Checks T encoded frames of image feature `f`: header format and shape; returns T.
+    fn check_encoded(
+        &self,
+        f: &Feature,
+        e: &EncodedFrames<'_>,
+        err: &dyn Fn(&str, String) -> StoreError,
+    ) -> Result<u64> {
+        let Some(spec) = f.image else {
+            return Err(err(
+                &f.name,
+                format!(
+                    "encoded image bytes given for a {} feature; only image features take them",
+                    f.dtype
+                ),
+            ));
+        };
+        if e.frames.is_empty() {
+            return Err(err(
+                &f.name,
+                "episode has 0 frames; episodes must not be empty".into(),
+            ));
+        }
+        let checked = map_frames(
+            e.frames.len(),
+            e.frames.iter().map(|b| b.len()).sum::<usize>() / 8,
+            |j| check_frame(&spec, e.frames[j]),
+        );
+        if let Some((j, Err(reason))) = checked.into_iter().enumerate().find(|(_, r)| r.is_err()) {
+            return Err(err(&f.name, format!("frame {j}: {reason}")));
+        }
+        Ok(e.frames.len() as u64)
     }
 
     fn flush_shard(&mut self) -> Result<()> {
@@ -457,10 +690,25 @@ impl StoreWriter {
         let index = self.shards.len();
         let file = shard_file_name(index);
         let path = self.root.join(&file);
-        let (header, _) = encode_header(&self.schema, self.buf_frames, index);
+        let blob_bytes: Vec<u64> = self.bufs.iter().map(|b| b.len() as u64).collect();
+        let tensors = shard_tensors(&self.schema, self.buf_frames, &blob_bytes);
+        let header = encode_header(&self.schema, &tensors, index);
+        let offsets: Vec<Vec<u8>> = self
+            .ends
+            .iter()
+            .map(|ends| {
+                std::iter::once(0u64)
+                    .chain(ends.iter().copied())
+                    .flat_map(|v| v.to_le_bytes())
+                    .collect()
+            })
+            .collect();
         let mut parts: Vec<&[u8]> = vec![&header];
-        for i in layout_order(&self.schema) {
-            parts.push(&self.bufs[i]);
+        for t in &tensors {
+            parts.push(match t.role {
+                TensorRole::Data => &self.bufs[t.feature],
+                TensorRole::ImageOffsets => &offsets[t.feature],
+            });
         }
         let num_bytes = parts.iter().map(|p| p.len() as u64).sum();
         let xxh3_64 = write_atomic(&path, &parts, self.opts.fsync)?;
@@ -473,7 +721,11 @@ impl StoreWriter {
         for b in &mut self.bufs {
             b.clear();
         }
+        for e in &mut self.ends {
+            e.clear();
+        }
         self.buf_frames = 0;
+        self.buf_bytes = 0;
         Ok(())
     }
 
@@ -547,6 +799,7 @@ impl StoreWriter {
         self.shards = manifest.shards;
         self.state = State::Committed;
         self.bufs = Vec::new();
+        self.ends = Vec::new();
         self.lock = None;
         Ok(self.root.clone())
     }
@@ -598,5 +851,25 @@ impl Drop for StoreWriter {
     /// A writer dropped without `commit` is aborted: its partial files could never be opened.
     fn drop(&mut self) {
         let _ = self.abort();
+    }
+}
+
+/// One encoded frame's header against the declaration (the message names what differs).
+fn check_frame(spec: &ImageSpec, bytes: &[u8]) -> std::result::Result<(), String> {
+    spec.check_header(bytes).map(|_| ())
+}
+
+/// `f(0), ..., f(n - 1)`: on the store's pool when the work (about `bytes` of image data)
+/// is worth it, on the calling thread otherwise. Never on rayon's global pool, which a
+/// forked child cannot use.
+fn map_frames<R: Send>(n: usize, bytes: usize, f: impl Fn(usize) -> R + Sync + Send) -> Vec<R> {
+    let pool = if n > 1 && bytes >= 64 << 10 {
+        pool::pool(pool::default_threads())
+    } else {
+        None
+    };
+    match pool {
+        Some(p) => p.install(|| (0..n).into_par_iter().with_max_len(1).map(f).collect()),
+        None => (0..n).map(f).collect(),
     }
 }
