@@ -210,7 +210,7 @@ fn bad_frames_are_typed_errors() {
         .collect();
     // A frame of another size: the writer names episode, frame and feature.
     let small = ImageSpec::new("png", &[8, 8, 3]).unwrap();
-    let wrong = small.encode(&vec![0u8; 8 * 8 * 3], 95).unwrap();
+    let wrong = small.encode(&[0u8; 8 * 8 * 3], 95).unwrap();
     let refs: Vec<&[u8]> = vec![&frames[0], &wrong, &frames[2]];
     let err = w
         .add_episode_with_images(

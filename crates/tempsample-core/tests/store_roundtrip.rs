@@ -577,7 +577,7 @@ fn corruption_is_reported_not_crashed() {
     // wrong format version
     let mpath = root.join("manifest.json");
     let manifest = fs::read_to_string(&mpath).unwrap();
-    fs::write(&mpath, manifest.replace("\"version\": 2", "\"version\": 3")).unwrap();
+    fs::write(&mpath, manifest.replace("\"version\": 3", "\"version\": 4")).unwrap();
     let e = Store::open(&root, Advice::Random).unwrap_err();
     assert!(
         matches!(
