@@ -94,7 +94,7 @@ def _check_state(state: Any, config: Dict[str, Any], kind: str) -> Dict[str, Any
     """Validates a state dict against this object's configuration; names what differs."""
     if not isinstance(state, Mapping):
         raise ResumeStateError(f"{kind} state must be a dict, got {type(state).__name__}")
-    if state.get("version") != STATE_VERSION:
+    if state.get("version") != STATE_VERSION or isinstance(state.get("version"), bool):
         raise ResumeStateError(
             f"{kind} state has version {state.get('version')!r}; this library reads "
             f"version {STATE_VERSION}"
@@ -120,18 +120,157 @@ def _cursors_for(sampler: IndexSampler, position: int) -> Optional[List[int]]:
     return None if sampler.replacement else sampler.cursors(position)
 
 
-def _install_cursors(sampler: IndexSampler, state: Mapping[str, Any], position: int) -> None:
-    cursors = state.get("cursors")
-    if cursors is None or sampler.replacement:
-        return
-    if state.get("position") != position:
+#: Saved cursors are recomputed (a replay of the task draws before them) and compared when
+#: they lie at most this many samples into the stream: well under a second. Further in, a
+#: replay would cost what the saved cursors exist to avoid (~7 ns a sample), so the state's
+#: ``check`` digest and a statistical test of every task's cursor guard them instead.
+VERIFY_REPLAY_SAMPLES = 1 << 22
+#: A cursor further than this many standard deviations from its expected draw count is
+#: refused (a genuine state is that far off with probability < 1e-15 per task).
+_CURSOR_SIGMAS = 8.0
+#: The statistical test evaluates one probability vector per schedule segment; past this
+#: many (segments x tasks) numbers it is skipped.
+_MAX_EXPECTATION_CELLS = 1 << 24
+
+
+def _seal(state: Dict[str, Any]) -> Dict[str, Any]:
+    """Adds ``check``: a digest of every other field. It catches a state edited by hand or
+    damaged on the way, not someone who recomputes it (it is no secret)."""
+    state["check"] = _digest({k: v for k, v in state.items() if k != "check"})
+    return state
+
+
+def _seal_status(state: Mapping[str, Any]) -> Optional[bool]:
+    """True: ``check`` matches; False: the state has none (written before states had it);
+    None: it does not match."""
+    check = state.get("check")
+    if check is None:
+        return False
+    if isinstance(check, str) and check == _digest(
+        {k: v for k, v in state.items() if k != "check"}
+    ):
+        return True
+    return None
+
+
+def _check_seal(state: Mapping[str, Any], kind: str) -> bool:
+    """:func:`_seal_status`, raising for a mismatch."""
+    status = _seal_status(state)
+    if status is None:
         raise ResumeStateError(
-            f"state cursors are for sample {state.get('position')!r}, expected {position}"
+            f"{kind} state fails its check digest: a field was changed after state_dict() "
+            "wrote it (resuming from it would continue a different sample stream); use an "
+            "unedited state, or state_dict(step=...) to resume at another step"
         )
+    return status
+
+
+def _int_field(
+    state: Mapping[str, Any], key: str, kind: str, lo: int, hi: Optional[int] = None
+) -> int:
+    """``state[key]`` as an int in ``[lo, hi]``; bools, floats and strings are refused."""
+    value = state.get(key)
+    ok = isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+    if not ok or value < lo or (hi is not None and value > hi):
+        where = f"[{lo}, {hi}]" if hi is not None else f">= {lo}"
+        got = "missing" if key not in state else f"{value!r} ({type(value).__name__})"
+        raise ResumeStateError(f"{kind} state field {key!r} must be an integer {where}, got {got}")
+    return int(value)
+
+
+def _task_label(names: Optional[Sequence[str]], t: int) -> str:
+    return f"task {t} ({names[t]!r})" if names is not None and t < len(names) else f"task {t}"
+
+
+def _expected_draws(sampler: IndexSampler, position: int) -> Optional[tuple]:
+    """Mean and variance of every task's draw count before ``position`` (task draws are
+    independent categorical draws with the segment's probabilities), or None if too big."""
+    seg, total = sampler.segment_size, sampler.total_samples
+    inside = min(position, total)
+    segments = -(-inside // seg) + (1 if position > total else 0)
+    if segments * sampler.num_tasks > _MAX_EXPECTATION_CELLS:
+        return None
+    mean = np.zeros(sampler.num_tasks)
+    var = np.zeros(sampler.num_tasks)
+    for first in range(0, inside, seg):
+        p = sampler.probabilities_at(first)
+        n = min(first + seg, inside) - first
+        mean += n * p
+        var += n * p * (1 - p)
+    if position > total:  # past the end the last segment's probabilities hold
+        p = sampler.probabilities_at(total)
+        mean += (position - total) * p
+        var += (position - total) * p * (1 - p)
+    return mean, var
+
+
+def _install_cursors(
+    sampler: IndexSampler,
+    state: Mapping[str, Any],
+    position: int,
+    kind: str,
+    sealed: bool,
+    names: Optional[Sequence[str]] = None,
+) -> None:
+    """Installs the state's cursors for ``position`` after checking them against what the
+    sampler computes: recomputed exactly up to ``VERIFY_REPLAY_SAMPLES``; further in, a
+    sealed state's are tested against their expected counts and an unsealed state's are
+    not trusted (the sampler replays instead). A mismatch names the task."""
+    cursors = state.get("cursors")
+    if sampler.replacement:
+        return  # with replacement no sample depends on cursors
+    if cursors is None:
+        return
+    if state.get("position") != position or isinstance(state.get("position"), bool):
+        raise ResumeStateError(
+            f"{kind} state cursors are for sample {state.get('position')!r}, but its step "
+            f"starts at sample {position}"
+        )
+    if not isinstance(cursors, (list, tuple)) or len(cursors) != sampler.num_tasks:
+        got = len(cursors) if isinstance(cursors, (list, tuple)) else type(cursors).__name__
+        raise ResumeStateError(
+            f"{kind} state cursors must be a list of {sampler.num_tasks} integers (one per "
+            f"task), got {got}"
+        )
+    for t, c in enumerate(cursors):
+        if isinstance(c, bool) or not isinstance(c, (int, np.integer)) or c < 0:
+            raise ResumeStateError(
+                f"{kind} state cursors: {_task_label(names, t)} has {c!r}; cursors are "
+                "integers >= 0 (draws of the task before the resume point)"
+            )
+    if sum(int(c) for c in cursors) != position:
+        raise ResumeStateError(
+            f"{kind} state cursors sum to {sum(int(c) for c in cursors)}, but {position} "
+            "samples precede the resume point (each sample draws one task)"
+        )
+    if position <= VERIFY_REPLAY_SAMPLES:
+        truth = sampler.cursors(position)
+        for t, (c, want) in enumerate(zip(cursors, truth)):
+            if int(c) != want:
+                raise ResumeStateError(
+                    f"{kind} state cursors: {_task_label(names, t)} has {int(c)} draws "
+                    f"before sample {position}, but the sampler computes {want}; the state "
+                    "was edited or belongs to another stream"
+                )
+        return
+    if not sealed:
+        return  # not verifiable without a replay: let the sampler replay (slow, exact)
+    expected = _expected_draws(sampler, position)
+    if expected is not None:
+        mean, var = expected
+        for t, c in enumerate(cursors):
+            spread = _CURSOR_SIGMAS * math.sqrt(var[t]) + 1.0
+            if abs(int(c) - mean[t]) > spread:
+                raise ResumeStateError(
+                    f"{kind} state cursors: {_task_label(names, t)} has {int(c)} draws "
+                    f"before sample {position}, but about {mean[t]:.0f} +- "
+                    f"{math.sqrt(var[t]):.0f} are expected; the state was edited or "
+                    "belongs to another stream"
+                )
     try:
-        sampler.set_cursors(position, cursors)
-    except ValueError as exc:
-        raise ResumeStateError(f"state cursors do not fit this sampler: {exc}") from exc
+        sampler.set_cursors(position, [int(c) for c in cursors])
+    except (ValueError, TypeError, OverflowError) as exc:
+        raise ResumeStateError(f"{kind} state cursors do not fit this sampler: {exc}") from exc
 
 
 class TemperatureSampledDataset(IterableDataset):
@@ -390,21 +529,135 @@ class TemperatureSampledDataset(IterableDataset):
         info = get_worker_info()
         if info is not None and self._worker_resume is not None:
             state["worker"] = dict(self._worker_resume)
-        return state
+        return _seal(state)
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         """Resumes at ``state["step"]`` (on any world size and number of workers with the same
-        global batch). Raises ResumeStateError for a state of another configuration."""
+        global batch).
+
+        Every field is checked before anything changes: the configuration (another store,
+        seed, schedule, ... is refused, naming the field), the types and ranges of ``step``
+        and of the ``worker`` section that a DataLoader worker adds (its id, worker count and
+        next step, consistent with ``step``), the ``check`` digest, and the per-task cursors
+        against what the sampler computes (see ``VERIFY_REPLAY_SAMPLES``). Anything wrong
+        raises ResumeStateError naming the field (or task)."""
         state = _check_state(state, self._config, "dataset")
-        step = state.get("step")
-        if not isinstance(step, int) or not 0 <= step <= self.total_steps:
-            raise ResumeStateError(f"state step {step!r} is not in [0, {self.total_steps}]")
-        _install_cursors(self.sampler, state, step * self.global_batch_size)
+        step = _int_field(state, "step", "dataset", 0, self.total_steps)
+        worker = self._check_worker_section(state, step)
+        # Cursors first (a mismatch found by recomputing names the task), then the digest.
+        _install_cursors(
+            self.sampler,
+            state,
+            step * self.global_batch_size,
+            "dataset",
+            bool(_seal_status(state)),
+            self.store.task_names,
+        )
+        _check_seal(state, "dataset")
+        info = get_worker_info()
+        if worker is not None and info is not None:
+            if (worker["id"], worker["num_workers"]) != (info.id, info.num_workers):
+                raise ResumeStateError(
+                    f"dataset state is of DataLoader worker {worker['id']} of "
+                    f"{worker['num_workers']}, but was loaded into worker {info.id} of "
+                    f"{info.num_workers}"
+                )
         self._start_step = step
         self._next_step = step
+        self._worker_resume = worker if info is not None else None
+
+    def _check_worker_section(self, state: Mapping[str, Any], step: int) -> Optional[Dict]:
+        """The ``worker`` section of a state, validated: types, ranges, and consistency with
+        the state's ``step`` (the worker saved ``step`` = its last batch + 1 and
+        ``next_step`` = its last batch + its worker count)."""
         worker = state.get("worker")
-        info = get_worker_info()
-        self._worker_resume = dict(worker) if (worker and info is not None) else None
+        if worker is None:
+            return None
+        keys = {"id", "num_workers", "next_step"}
+        if not isinstance(worker, Mapping) or set(worker) != keys:
+            got = sorted(worker) if isinstance(worker, Mapping) else type(worker).__name__
+            raise ResumeStateError(
+                f"dataset state field 'worker' must be a dict with keys {sorted(keys)}, got {got}"
+            )
+        num = _int_field(worker, "num_workers", "dataset state worker", 1, 1 << 16)
+        wid = _int_field(worker, "id", "dataset state worker", 0, num - 1)
+        nxt = _int_field(worker, "next_step", "dataset state worker", 0, self.total_steps + num)
+        if nxt != step + num - 1:
+            raise ResumeStateError(
+                f"dataset state of worker {wid} has next_step {nxt}, but its step is {step}: "
+                f"a worker of {num} that handed out batch {step - 1} runs batch "
+                f"{step + num - 1} next (an edited next_step would replay or skip batches)"
+            )
+        return {"id": wid, "num_workers": num, "next_step": nxt}
+
+    def check_loader_state(self, loader_state: Mapping[str, Any]) -> None:
+        """Checks a whole ``StatefulDataLoader.state_dict()`` over this dataset before
+        ``loader.load_state_dict``: each worker's section (as ``load_state_dict`` does) and
+        their consistency: one configuration, worker ids ``0..N-1``, and next batches that
+        are N consecutive steps in round-robin order after the worker that delivered last
+        (so no batch is replayed or skipped). Raises
+        ResumeStateError naming the worker and field."""
+        if not isinstance(loader_state, Mapping):
+            raise ResumeStateError(
+                f"loader state must be a dict, got {type(loader_state).__name__}"
+            )
+        snapshot = loader_state.get("_snapshot")
+        if snapshot is None:  # num_workers=0: the dataset's own state
+            inner = loader_state.get("dataset_state")
+            if inner is not None:
+                self._check_full(inner, None)
+            return
+        workers = snapshot.get("_worker_snapshots") if isinstance(snapshot, Mapping) else None
+        if not isinstance(workers, Mapping) or not workers:
+            raise ResumeStateError("loader state has no '_snapshot._worker_snapshots' section")
+        nexts: Dict[int, int] = {}
+        for key, wstate in workers.items():
+            if not isinstance(wstate, Mapping) or "dataset_state" not in wstate:
+                raise ResumeStateError(f"loader state worker {key!r} has no dataset_state")
+            wid = wstate.get("worker_id")
+            if isinstance(wid, bool) or not isinstance(wid, int) or key != f"worker_{wid}":
+                raise ResumeStateError(f"loader state worker {key!r} has worker_id {wid!r}")
+            nexts[wid] = self._check_full(wstate["dataset_state"], (wid, len(workers)))
+        if sorted(nexts) != list(range(len(workers))):
+            raise ResumeStateError(f"loader state workers are {sorted(nexts)}, not 0..N-1")
+        # The loader takes batches round-robin, in order: the worker after the one that
+        # delivered last runs the next step, the others the steps after it, in turn.
+        num = len(workers)
+        last = snapshot.get("_last_yielded_worker_id")
+        if isinstance(last, bool) or not isinstance(last, int) or not 0 <= last < num:
+            raise ResumeStateError(
+                f"loader state '_last_yielded_worker_id' is {last!r}, not a worker 0..{num - 1}"
+            )
+        first = nexts[(last + 1) % num]
+        want = {(last + 1 + k) % num: first + k for k in range(num)}
+        if nexts != want:
+            raise ResumeStateError(
+                "loader state workers resume at steps "
+                + ", ".join(f"worker {w}: {n}" for w, n in sorted(nexts.items()))
+                + f"; after worker {last} delivered last, {num} workers resume at {num} "
+                "consecutive steps in turn ("
+                + ", ".join(f"worker {w}: {n}" for w, n in sorted(want.items()))
+                + "), otherwise batches are replayed or skipped"
+            )
+
+    def _check_full(self, state: Any, worker: Optional[tuple]) -> int:
+        """Validates one saved dataset state (no side effects); returns the step the worker
+        (or the process) runs next."""
+        state = _check_state(state, self._config, "dataset")
+        step = _int_field(state, "step", "dataset", 0, self.total_steps)
+        section = self._check_worker_section(state, step)
+        _check_seal(state, "dataset")
+        if worker is None:
+            return step
+        wid, num = worker
+        if section is None:  # the worker had not handed out a batch yet
+            return step + wid
+        if (section["id"], section["num_workers"]) != (wid, num):
+            raise ResumeStateError(
+                f"dataset state of loader worker {wid} of {num} says it is worker "
+                f"{section['id']} of {section['num_workers']}"
+            )
+        return section["next_step"]
 
     def __repr__(self) -> str:
         return (
@@ -538,24 +791,55 @@ class TemperatureSampler(Sampler[int]):
                 self._yielded += 1
                 yield i
 
+    def _position(self, epoch: int, consumed: int) -> int:
+        """First sample of the global batch that holds this rank's next index."""
+        return (epoch * self.steps_per_epoch + consumed // self.batch_size) * (
+            self.global_batch_size
+        )
+
     def state_dict(self, consumed: Optional[int] = None) -> Dict[str, Any]:
         """State resuming after ``consumed`` samples of the current epoch (default: the
-        number this iterator has yielded, exact with ``num_workers=0``)."""
+        number this iterator has yielded, exact with ``num_workers=0``). It carries the
+        per-task cursors of the resume point, so resuming needs no replay of the draws
+        before it (milliseconds at any step)."""
+        if consumed is not None and (
+            isinstance(consumed, bool)
+            or not isinstance(consumed, (int, np.integer))
+            or not 0 <= consumed <= self.num_samples
+        ):
+            raise InvalidArgumentError(
+                f"consumed must be an integer in [0, {self.num_samples}], got {consumed!r}"
+            )
         done = self._yielded if consumed is None else int(consumed)
-        return {
-            "version": STATE_VERSION,
-            "epoch": self.epoch,
-            "consumed": done,
-            "config": dict(self._config),
-        }
+        position = self._position(self.epoch, done)
+        return _seal(
+            {
+                "version": STATE_VERSION,
+                "epoch": self.epoch,
+                "consumed": done,
+                "position": position,
+                "cursors": _cursors_for(self.sampler, position),
+                "config": dict(self._config),
+            }
+        )
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Resumes after ``state["consumed"]`` samples of epoch ``state["epoch"]``. Every
+        field is checked first (types, ``epoch`` < ``num_epochs``, ``consumed`` <=
+        ``num_samples``, the ``check`` digest, the cursors against what the sampler
+        computes); anything wrong raises ResumeStateError naming the field or task."""
         state = _check_state(state, self._config, "sampler")
-        consumed, epoch = state.get("consumed"), state.get("epoch")
-        if not isinstance(consumed, int) or not 0 <= consumed <= self.num_samples:
-            raise ResumeStateError(f"state consumed {consumed!r} not in [0, {self.num_samples}]")
-        if not isinstance(epoch, int) or epoch < 0:
-            raise ResumeStateError(f"state epoch {epoch!r} is not an integer >= 0")
+        epoch = _int_field(state, "epoch", "sampler", 0, self.num_epochs - 1)
+        consumed = _int_field(state, "consumed", "sampler", 0, self.num_samples)
+        if "cursors" in state:
+            _install_cursors(
+                self.sampler,
+                state,
+                self._position(epoch, consumed),
+                "sampler",
+                bool(_seal_status(state)),
+            )
+        _check_seal(state, "sampler")
         self.epoch, self._start, self._yielded = epoch, consumed, consumed
 
 
