@@ -680,8 +680,20 @@ class TemperatureSampler(Sampler[int]):
         rank, world_size: Default to torch.distributed's when initialised, else 0 and 1.
         batch_size: The DataLoader's per-rank batch size; ranks take contiguous slices of each
             global batch of ``batch_size * world_size`` samples.
-        num_epochs: Epochs the schedule spans (progress runs over all of them).
+        num_epochs: Epochs the schedule spans (progress runs over all of them). An epoch
+            past them raises ``InvalidArgumentError``.
         size_unit: ``"frames"`` or ``"episodes"`` for tau/schedule mixtures.
+
+    Epochs: until :meth:`set_epoch` is called, each new iterator after the first starts the
+    next epoch (so a loop that never calls ``set_epoch``, like LeRobot's, still moves along
+    the schedule instead of repeating epoch 0); once it is called, the epoch is what it set.
+    ``state_dict`` records the epoch either way, so resuming is exact.
+
+    HF Accelerate: ``accelerator.prepare(loader)`` shards the loader's batches over its
+    processes again, so build the sampler for one process, ``rank=0, world_size=1``, with the
+    per-process ``batch_size``: process r then receives global batches r, r + W, ... of the
+    single-process stream (together: the whole stream, once). A sampler built with its own
+    rank and world size under ``prepare`` would give each process half of its share.
     """
 
     def __init__(
@@ -720,10 +732,13 @@ class TemperatureSampler(Sampler[int]):
         per_frame = np.repeat(episode_tasks, lengths)
         bad = np.flatnonzero(per_frame != tk_sorted)
         if bad.size:
-            frame = int(order[bad[0]])
+            row = int(order[bad[0]])
+            group = int(np.searchsorted(starts, bad[0], side="right")) - 1
+            within = int(bad[0] - starts[group])  # the episode's rows in dataset order
             raise InvalidArgumentError(
-                f"frame {frame} of episode {int(ep[frame])} has task {int(tk[frame])}, but the "
-                f"episode's first frame has task {int(per_frame[bad[0]])}; one task per episode"
+                f"dataset row {row} (frame {within} of episode {int(ep[row])}) has task "
+                f"{int(tk[row])}, but the episode's first frame has task "
+                f"{int(per_frame[bad[0]])}; one task per episode"
             )
         # The engine numbers frames episode by episode; map back to dataset indices.
         self._order = None if contiguous else order.astype(np.int64)
@@ -758,17 +773,46 @@ class TemperatureSampler(Sampler[int]):
         self.epoch = 0
         self._start = 0  # samples of this epoch already consumed (resume point)
         self._yielded = 0
+        # Until set_epoch() is called, each new iterator after the first starts the next
+        # epoch (training loops like LeRobot's never call set_epoch).
+        self._auto_epoch = True
+        self._iterated = False
 
     def __len__(self) -> int:
         return self.num_samples
 
     def set_epoch(self, epoch: int) -> None:
-        """Selects the epoch's part of the stream (epochs continue the same global stream)."""
+        """Selects the epoch's part of the stream (epochs continue the same global stream).
+        Once called, epochs no longer advance by themselves on each new iterator."""
         if isinstance(epoch, bool) or not isinstance(epoch, (int, np.integer)) or epoch < 0:
             raise InvalidArgumentError(f"epoch must be an integer >= 0, got {epoch!r}")
+        self._check_epoch(int(epoch))
         if epoch != self.epoch:
             self._start = 0
         self.epoch = int(epoch)
+        self._auto_epoch = False
+
+    def _check_epoch(self, epoch: int) -> None:
+        if epoch >= self.num_epochs:
+            raise InvalidArgumentError(
+                f"epoch {epoch} is past the {self.num_epochs} epoch(s) the sampler was built "
+                f"for (num_epochs={self.num_epochs}: the schedule spans them); build it with a "
+                "larger num_epochs"
+            )
+
+    def _next_start(self) -> int:
+        """Where the next iterator starts in its epoch (0 when it will start a new one)."""
+        advance = self._auto_epoch and (self._iterated or self._start >= self.num_samples)
+        return 0 if advance else self._start
+
+    def _begin_iteration(self) -> None:
+        """Called as an iterator starts: without set_epoch, a new iterator after one that has
+        run (or after a state saved at the end of an epoch) starts the next epoch."""
+        if self._auto_epoch and (self._iterated or self._start >= self.num_samples):
+            self._check_epoch(self.epoch + 1)
+            self.epoch += 1
+            self._start = 0
+        self._iterated = True
 
     def batches(self) -> Iterator[np.ndarray]:
         """Index arrays, one per step, of this rank for the rest of the current epoch."""
@@ -785,6 +829,7 @@ class TemperatureSampler(Sampler[int]):
             yield idx
 
     def __iter__(self) -> Iterator[int]:
+        self._begin_iteration()
         self._yielded = self._start
         for idx in self.batches():
             for i in idx.tolist():
@@ -841,6 +886,7 @@ class TemperatureSampler(Sampler[int]):
             )
         _check_seal(state, "sampler")
         self.epoch, self._start, self._yielded = epoch, consumed, consumed
+        self._iterated = False  # the next iterator continues the loaded epoch
 
 
 class TemperatureBatchSampler(TemperatureSampler):
@@ -848,9 +894,10 @@ class TemperatureBatchSampler(TemperatureSampler):
     for ``DataLoader(dataset, batch_sampler=...)`` (feeds ``dataset.__getitems__``)."""
 
     def __len__(self) -> int:
-        return self.steps_per_epoch - self._start // self.batch_size
+        return self.steps_per_epoch - self._next_start() // self.batch_size
 
     def __iter__(self) -> Iterator[List[int]]:  # type: ignore[override]
+        self._begin_iteration()
         self._yielded = self._start
         for idx in self.batches():
             self._yielded += len(idx)
