@@ -361,3 +361,56 @@ def test_exception_importable():
     from tempsample_rs.errors import IngestError, TempsampleError
 
     assert issubclass(IngestError, TempsampleError)
+
+
+# -- what an import tells the user about tasks ------------------------------------------------
+
+
+@pytest.mark.parametrize("version", ["v2.1", "v3.0"])
+def test_episodes_that_change_task_are_reported(tmp_path, version, capsys):
+    def patch(cols):
+        ti = cols["task_index"].to_numpy().copy()
+        if cols["episode_index"].to_numpy()[0] == 3:
+            ti[6:] = 2  # the last 3 of episode 3's 9 frames name another task
+        return {"task_index": pa.array(ti)}
+
+    make_lerobot(tmp_path / "d", version, EPISODES, patch=patch)
+    reader = LeRobotReader(tmp_path / "d", name="koch")
+    report = combine.ingest_sources([reader], tmp_path / "s", progress=False, fsync=False)
+    assert reader.metadata["multi_task_episodes"] == [3]
+    (warning,) = report.sources[0]["warnings"]
+    assert "1 episode(s) change task within the episode (3 frames)" in warning
+    assert f"episode 3: 3 of 9 frames had {TASKS[2]!r}, labelled {TASKS[0]!r}" in warning
+    assert "warning: koch: 1 episode(s) change task" in report.summary()
+    assert combine.read_sources(tmp_path / "s")["sources"][0]["warnings"] == [warning]
+    # on the command line: on stderr while it runs and in the final report
+    capsys.readouterr()
+    rc = cli_main(
+        [
+            "ingest",
+            "lerobot",
+            f"koch={tmp_path / 'd'}",
+            "--out",
+            str(tmp_path / "c"),
+            "--no-progress",
+            "--no-fsync",
+        ]
+    )
+    out = capsys.readouterr()
+    assert rc == 0
+    assert "warning: koch: 1 episode(s) change task" in out.err
+    assert "warning: koch: 1 episode(s) change task" in out.out
+
+
+@pytest.mark.parametrize("version", ["v2.1", "v3.0"])
+def test_source_task_index_is_kept(tmp_path, version):
+    # LeRobot task 2 appears first, so it is the store's task 0 (first appearance).
+    make_lerobot(tmp_path / "d", version, [(0, 2, 5), (1, 0, 4), (2, 1, 3), (4, 2, 2)])
+    report = combine.ingest_sources(
+        [LeRobotReader(tmp_path / "d", name="k")], tmp_path / "s", progress=False, fsync=False
+    )
+    store = ts.Store.open(tmp_path / "s")
+    assert store.task_names == [f"k/{TASKS[2]}", f"k/{TASKS[0]}", f"k/{TASKS[1]}"]
+    mapping = combine.read_sources(store)["sources"][0]["source_task_index"]
+    assert mapping == {"0": [2], "1": [0], "2": [1]}
+    assert report.sources[0]["source_task_index"] == mapping

@@ -140,3 +140,114 @@ def test_accelerate_prepare_on_cpu():
         for r in range(2)
     ]
     assert sum(len(sum(batches_of(d), [])) for d in twice) == 32  # of 64 sampled
+
+
+# -- LeRobot's batch conventions -------------------------------------------------------------------
+
+
+def reward_store(path):
+    """Episodes of 2 tasks with a shape-[1] feature, values = global frame id."""
+    features = {
+        "reward": {"dtype": "float32", "shape": [1]},
+        "action": {"dtype": "float32", "shape": [2]},
+    }
+    frame = 0
+    with ts.StoreWriter(path, features=features) as w:
+        for i, n in enumerate([8, 3, 12, 6, 2, 9]):
+            ids = np.arange(frame, frame + n, dtype=np.float32)
+            task = "pick" if i % 2 == 0 else "push"
+            w.add_episode(
+                task,
+                {"reward": ids[:, None], "action": np.stack([ids, -ids], 1)},
+                instruction=None if task == "push" else "pick up the cube",
+            )
+            frame += n
+    return ts.Store.open(path)
+
+
+def lerobot_ds(store, **kw):
+    from tempsample_rs.torch import TemperatureSampledDataset
+
+    args = dict(mixture=2.0, batch_size=16, total_steps=6, seed=1)
+    args.update(kw)
+    return TemperatureSampledDataset(store, **args)
+
+
+def test_lerobot_batch_format(tmp_path):
+    store = reward_store(tmp_path / "s")
+    plain = list(lerobot_ds(store, deltas={"action": [0, 1]}))
+    ours = list(lerobot_ds(store, deltas={"action": [0, 1], "reward": [0, 1]}))
+    lero = list(
+        lerobot_ds(store, deltas={"action": [0, 1], "reward": [0, 1]}, batch_format="lerobot")
+    )
+    flat = list(lerobot_ds(store, batch_format="lerobot"))
+    # The default output is unchanged: [B, 1] for a shape-[1] feature, no task strings.
+    assert plain[0]["reward"].shape == (16, 1) and "task" not in plain[0]
+    for a, b, c in zip(ours, lero, flat):
+        assert b["reward"].shape == (16, 2) and c["reward"].shape == (16,)
+        torch.testing.assert_close(b["reward"], a["reward"].squeeze(-1))
+        torch.testing.assert_close(c["reward"], a["reward"][:, 0, 0])
+        assert b["action"].shape == a["action"].shape  # shape [2] stays [B, T, 2]
+        names = [store.task_names[t] for t in b["task_index"].tolist()]
+        assert b["task"] == ["pick up the cube" if n == "pick" else "push" for n in names]
+    with pytest.raises(ts.InvalidArgumentError, match="batch_format"):
+        lerobot_ds(store, batch_format="LeRobot")
+
+
+def test_drop_n_last_frames(tmp_path):
+    store = reward_store(tmp_path / "s")
+    ds = lerobot_ds(store, drop_n_last_frames=3, total_steps=40)
+    frames = torch.cat([b["frame_index"] for b in ds])
+    episode = torch.cat([b["episode_index"] for b in ds])
+    index = torch.cat([b["index"] for b in ds])
+    lengths = torch.as_tensor(np.array(store.episode_lengths))
+    assert bool((frames < lengths[episode] - 3).all())
+    # episodes of <= 3 frames are never drawn; the others are, up to their last kept frame
+    assert set(episode.tolist()) == {0, 2, 3, 5}
+    assert int(frames[episode == 2].max()) == 12 - 4
+    starts = torch.as_tensor(np.array(store.episode_starts))
+    assert torch.equal(index, starts[episode] + frames)
+    # the values gathered are the frames the ids name
+    reward = torch.cat([b["reward"] for b in ds])[:, 0]
+    assert torch.equal(reward.long(), index)
+    # resume works with the option, and a state without it is refused
+    state = ds.state_dict(step=5)
+    again = lerobot_ds(store, drop_n_last_frames=3, total_steps=40)
+    again.load_state_dict(state)
+    torch.testing.assert_close(next(iter(again))["index"], list(ds)[5]["index"])
+    with pytest.raises(ts.ResumeStateError, match="drop_n_last_frames|sampler"):
+        lerobot_ds(store, total_steps=40).load_state_dict(state)
+    with pytest.raises(ts.InvalidArgumentError, match="leaves no frame"):
+        lerobot_ds(store, drop_n_last_frames=12)
+
+
+def test_delta_timestamps(tmp_path):
+    from tempsample_rs.torch import deltas_from_timestamps
+
+    store = reward_store(tmp_path / "s")
+    assert deltas_from_timestamps({"action": [-0.1, 0.0, 0.1, 0.2]}, 10) == {
+        "action": [-1, 0, 1, 2]
+    }
+    a = list(lerobot_ds(store, deltas={"action": [-1, 0, 1, 2]}))
+    b = list(lerobot_ds(store, delta_timestamps={"action": [-0.1, 0.0, 0.1, 0.2]}, fps=10))
+    for x, y in zip(a, b):
+        torch.testing.assert_close(x["action"], y["action"])
+        assert torch.equal(x["action_is_pad"], y["action_is_pad"])
+    with pytest.raises(ts.InvalidArgumentError, match="not a whole number of frames"):
+        deltas_from_timestamps({"action": [0.05]}, 10)
+    with pytest.raises(ts.InvalidArgumentError, match="fps="):
+        lerobot_ds(store, delta_timestamps={"action": [0.0]})  # no sources.json here
+    with pytest.raises(ts.InvalidArgumentError, match="both deltas and delta_timestamps"):
+        lerobot_ds(store, deltas={"action": [0]}, delta_timestamps={"action": [0.0]}, fps=10)
+
+
+def test_delta_timestamps_take_the_fps_of_a_lerobot_import(tmp_path):
+    from tempsample_rs.ingest import combine
+    from tempsample_rs.ingest.lerobot import LeRobotReader
+    from test_ingest_lerobot import EPISODES, make_lerobot
+
+    make_lerobot(tmp_path / "d", "v3.0", EPISODES, fps=10)
+    combine.ingest_sources([LeRobotReader(tmp_path / "d")], tmp_path / "s", progress=False)
+    store = ts.Store.open(tmp_path / "s")
+    ds = lerobot_ds(store, delta_timestamps={"action": [0.0, 0.1]})
+    assert ds.deltas == {"action": [0, 1]}

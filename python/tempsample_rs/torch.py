@@ -33,7 +33,9 @@ from tempsample_rs.stats import normalizer_for_store
 from tempsample_rs.store import Store
 
 __all__ = [
+    "BATCH_FORMATS",
     "STATE_VERSION",
+    "deltas_from_timestamps",
     "TemperatureSampledDataset",
     "TemperatureSampler",
     "TemperatureBatchSampler",
@@ -273,6 +275,69 @@ def _install_cursors(
         raise ResumeStateError(f"{kind} state cursors do not fit this sampler: {exc}") from exc
 
 
+#: ``batch_format`` values of :class:`TemperatureSampledDataset`.
+BATCH_FORMATS = ("tempsample", "lerobot")
+#: LeRobot's ``tolerance_s``: a delta timestamp must be this close to a whole frame.
+TIMESTAMP_TOLERANCE_S = 1e-4
+
+
+def deltas_from_timestamps(
+    delta_timestamps: Mapping[str, Sequence[float]], fps: float
+) -> Dict[str, List[int]]:
+    """LeRobot's ``delta_timestamps`` (seconds) as frame deltas at ``fps``:
+    ``{"action": [0.0, 0.1]}`` at 10 fps is ``{"action": [0, 1]}``. A time that is not a whole
+    number of frames (within ``TIMESTAMP_TOLERANCE_S``) raises InvalidArgumentError."""
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not (0 < fps < math.inf):
+        raise InvalidArgumentError(f"fps must be a finite number > 0, got {fps!r}")
+    if not isinstance(delta_timestamps, Mapping):
+        raise InvalidArgumentError(
+            "delta_timestamps must be a dict feature -> list of seconds, got "
+            f"{type(delta_timestamps).__name__}"
+        )
+    out: Dict[str, List[int]] = {}
+    for name, times in delta_timestamps.items():
+        frames = []
+        for t in list(times):
+            if isinstance(t, bool) or not isinstance(t, (int, float, np.integer, np.floating)):
+                raise InvalidArgumentError(f"delta_timestamps[{name!r}]: {t!r} is not a number")
+            d = float(t) * fps
+            if not math.isfinite(d) or abs(d - round(d)) / fps > TIMESTAMP_TOLERANCE_S:
+                raise InvalidArgumentError(
+                    f"delta_timestamps[{name!r}]: {t!r} s is not a whole number of frames at "
+                    f"{fps} fps (nearest: {round(d) / fps if math.isfinite(d) else t!r} s)"
+                )
+            frames.append(int(round(d)))
+        out[name] = frames
+    return out
+
+
+def _store_fps(store: Store, fps: Optional[float]) -> float:
+    if fps is not None:
+        return fps
+    from tempsample_rs.ingest.combine import read_sources
+
+    meta = read_sources(store)
+    found = {s.get("metadata", {}).get("fps") for s in (meta or {}).get("sources", [])}
+    if len(found) == 1 and None not in found:
+        return float(found.pop())
+    raise InvalidArgumentError(
+        "delta_timestamps needs the store's frame rate: pass fps= (the store's sources.json "
+        + ("records none" if not found or found == {None} else f"records several: {found}")
+        + ")"
+    )
+
+
+def _merge_deltas(
+    deltas: Optional[Dict[str, List[int]]], more: Dict[str, List[int]]
+) -> Dict[str, List[int]]:
+    both = sorted(set(deltas or {}) & set(more))
+    if both:
+        raise InvalidArgumentError(
+            f"{', '.join(both)} in both deltas and delta_timestamps; give each feature once"
+        )
+    return {**(deltas or {}), **more}
+
+
 class TemperatureSampledDataset(IterableDataset):
     """Batches of a store, temperature-sampled, for ``DataLoader(ds, batch_size=None)``.
 
@@ -304,9 +369,24 @@ class TemperatureSampledDataset(IterableDataset):
             download in the background the shards of this worker's next ``prefetch_batches``
             batches (default 4; ``0`` turns it off). Only timing changes: the batches, their
             order and ``state_dict`` are the same. Ignored for local stores.
+        batch_format: ``"tempsample"`` (default) or ``"lerobot"``: LeRobot's batch
+            conventions, i.e. a ``task`` entry (the list of the samples' task strings: the
+            task's instruction, else its name) and features of shape ``[1]`` as ``[B]``
+            (windows ``[B, T]``) instead of ``[B, 1]``.
+        drop_n_last_frames: Never sample the last ``n`` frames of an episode (LeRobot's
+            ``EpisodeAwareSampler``: an action chunk starting there would be mostly padding).
+            Episodes of at most ``n`` frames are not sampled; task sizes for a tau/schedule
+            mixture count the frames that can be sampled.
+        delta_timestamps: Windows in seconds, LeRobot's form (``{"action": [0.0, 0.1, ...]}``),
+            converted to frame deltas with ``fps``; each time must be a whole number of
+            frames within 1e-4 s (LeRobot's ``tolerance_s``). Merged with ``deltas`` (a
+            feature may be in only one of them).
+        fps: Frames per second of the store, for ``delta_timestamps``; default: the ``fps``
+            that the sources recorded in ``sources.json`` (LeRobot imports), if they agree.
 
     Each batch is a dict of tensors: the features (and windows), ``*_is_pad``, ``index``,
-    ``episode_index``, ``frame_index``, ``task_index`` (int64 ``[B]``) and ``step`` (0-d).
+    ``episode_index``, ``frame_index``, ``task_index`` (int64 ``[B]``) and ``step`` (0-d);
+    with ``batch_format="lerobot"`` also ``task`` (a list of strings).
     ``len(ds)`` is the number of batches this rank yields from the current start step.
     """
 
@@ -326,8 +406,27 @@ class TemperatureSampledDataset(IterableDataset):
         gather_threads: Optional[int] = None,
         normalize: Any = None,
         prefetch_batches: Optional[int] = None,
+        batch_format: str = "tempsample",
+        drop_n_last_frames: int = 0,
+        delta_timestamps: Optional[Mapping[str, Sequence[float]]] = None,
+        fps: Optional[float] = None,
     ) -> None:
         super().__init__()
+        if batch_format not in BATCH_FORMATS:
+            raise InvalidArgumentError(
+                f"batch_format must be one of {', '.join(map(repr, BATCH_FORMATS))}, "
+                f"got {batch_format!r}"
+            )
+        self.batch_format = batch_format
+        if (
+            isinstance(drop_n_last_frames, bool)
+            or not isinstance(drop_n_last_frames, (int, np.integer))
+            or drop_n_last_frames < 0
+        ):
+            raise InvalidArgumentError(
+                f"drop_n_last_frames must be an integer >= 0, got {drop_n_last_frames!r}"
+            )
+        self.drop_n_last_frames = int(drop_n_last_frames)
         if prefetch_batches is not None and (
             isinstance(prefetch_batches, bool)
             or not isinstance(prefetch_batches, (int, np.integer))
@@ -343,16 +442,30 @@ class TemperatureSampledDataset(IterableDataset):
         self.rank, self.world_size = _rank_and_world(rank, world_size)
         self.global_batch_size = self.batch_size * self.world_size
         self.deltas = None if deltas is None else {k: list(v) for k, v in deltas.items()}
+        if delta_timestamps is not None:
+            self.deltas = _merge_deltas(
+                self.deltas, deltas_from_timestamps(delta_timestamps, _store_fps(self.store, fps))
+            )
         self.features = None if features is None else list(features)
         self.gather_threads = gather_threads
-        sizes = task_sizes(
-            self.store.episode_lengths, self.store.episode_tasks, size_unit, self.store.num_tasks
-        )
+        lengths, tasks = self.store.episode_lengths, self.store.episode_tasks
+        # Episodes the sampler sees (all, or those longer than drop_n_last_frames, shortened).
+        self._episodes: Optional[np.ndarray] = None
+        if self.drop_n_last_frames:
+            kept = lengths > self.drop_n_last_frames
+            if not kept.any():
+                raise InvalidArgumentError(
+                    f"drop_n_last_frames={self.drop_n_last_frames} leaves no frame to sample: "
+                    f"the longest episode has {int(lengths.max())} frames"
+                )
+            self._episodes = np.flatnonzero(kept).astype(np.int64)
+            lengths, tasks = lengths[kept] - self.drop_n_last_frames, tasks[kept]
+        sizes = task_sizes(lengths, tasks, size_unit, self.store.num_tasks)
         self.mixture = resolve_mixture(mixture, sizes)
         steps_per_segment = max(1, math.ceil(self.total_steps / DEFAULT_SEGMENTS))
         self.sampler = IndexSampler(
-            self.store.episode_lengths,
-            self.store.episode_tasks,
+            lengths,
+            tasks,
             self.mixture,
             self.total_steps * self.global_batch_size,
             seed=seed,
@@ -373,6 +486,8 @@ class TemperatureSampledDataset(IterableDataset):
             "total_steps": self.total_steps,
             "global_batch_size": self.global_batch_size,
         }
+        if self.drop_n_last_frames:  # absent otherwise: states saved before it stay valid
+            self._config["drop_n_last_frames"] = self.drop_n_last_frames
         self._normalizer = normalizer_for_store(self.store, normalize, self.features)
         self._config["normalize"] = (
             None if self._normalizer is None else self._normalizer.describe()
@@ -404,7 +519,12 @@ class TemperatureSampledDataset(IterableDataset):
     def sample_indices(self, step: int) -> Dict[str, np.ndarray]:
         """This rank's part of global batch ``step``: task/episode/frame/global index arrays."""
         start, count = rank_slice(step, self.global_batch_size, self.world_size, self.rank)
-        return self.sampler.sample(start, count)
+        drawn = self.sampler.sample(start, count)
+        if self._episodes is not None:  # the sampler's episodes -> the store's
+            episode = self._episodes[drawn["episode_index"]]
+            drawn["episode_index"] = episode
+            drawn["index"] = self.store.episode_starts[episode] + drawn["frame_index"]
+        return drawn
 
     def batch_arrays(
         self, step: int, out: Optional[Mapping[str, np.ndarray]] = None
@@ -461,6 +581,22 @@ class TemperatureSampledDataset(IterableDataset):
                 batch[key] = torch.from_numpy(value)
         return batch
 
+    def _lerobot_conventions(self, batch: Dict[str, Any]) -> None:
+        """In place: ``task`` strings, and shape-[1] features without their last axis."""
+        texts = self._task_texts()
+        batch["task"] = [texts[t] for t in batch["task_index"].tolist()]
+        for name, spec in self.store.features.items():
+            if name in batch and list(spec["shape"]) == [1]:
+                batch[name] = batch[name].squeeze(-1)
+
+    def _task_texts(self) -> List[str]:
+        texts = getattr(self, "_texts", None)
+        if texts is None:
+            instructions = self.store.task_instructions
+            texts = [i if i else n for n, i in zip(self.store.task_names, instructions)]
+            self._texts = texts
+        return texts
+
     def _prefetch_shards(self, step: int) -> List[int]:
         """Shards batch ``step`` of this rank reads (windows stay inside their episode, so
         inside its shard)."""
@@ -479,6 +615,8 @@ class TemperatureSampledDataset(IterableDataset):
                 self.store.prefetch_shards(self._prefetch_shards(steps[queued]))
                 queued += 1
             batch = self._batch_tensors(step)
+            if self.batch_format == "lerobot":
+                self._lerobot_conventions(batch)
             batch["step"] = torch.tensor(step, dtype=torch.int64)
             # Set before yielding: once the consumer holds batch `step`, it has step + 1.
             self._next_step = step + 1

@@ -88,12 +88,15 @@ class SourceEpisode:
         data: ``{feature: ndarray [T, *shape]}`` for every feature of the reader's schema.
         source_index: The episode's index in the source (LeRobot ``episode_index``; RLDS
             record number).
+        source_task_index: The task's number in the source (LeRobot ``task_index``), if it
+            has one; ``sources.json`` maps the store's task numbers to these.
     """
 
     task: str
     instruction: Optional[str]
     data: Dict[str, np.ndarray]
     source_index: int
+    source_task_index: Optional[int] = None
 
 
 class SourceReader(Protocol):
@@ -108,6 +111,9 @@ class SourceReader(Protocol):
         skipped: Source features that are not imported, with the reason.
         metadata: JSON-able facts about the source (fps, codebase version, ...).
         num_episodes: Episodes :meth:`episodes` will yield, if known (for progress bars).
+
+    A reader may also have ``warnings``: a list of lines about the episodes read (e.g. data
+    relabelled), which :func:`ingest_sources` logs and keeps in the report.
     """
 
     name: str
@@ -160,6 +166,8 @@ class IngestReport:
             why = s.get("dropped_why", {})
             for feat in s["dropped_features"]:
                 lines.append(f"    dropped {feat}: {why.get(feat, 'not common to all sources')}")
+            for warning in s.get("warnings", []):
+                lines.append(f"    warning: {warning}")
         return "\n".join(lines)
 
 
@@ -311,6 +319,7 @@ def ingest_sources(
     episode_sources: List[Tuple[int, int]] = []
     task_source: Dict[str, int] = {}
     source_tasks: List[set] = [set() for _ in readers]
+    source_task_ids: List[Dict[str, set]] = [{} for _ in readers]
     instructions: Dict[str, str] = {}
     with StoreWriter(
         out,
@@ -338,6 +347,8 @@ def ingest_sources(
                     # Without namespaces sources may share a task string: the task counts
                     # for each of them (sources.json's task_dataset keeps the first owner).
                     source_tasks[si].add(task)
+                    if ep.source_task_index is not None:
+                        source_task_ids[si].setdefault(task, set()).add(int(ep.source_task_index))
                     data = {k: ep.data[k] for k in schema}
                     # The store keeps one instruction per task: the first one given.
                     instruction = ep.instruction
@@ -352,6 +363,9 @@ def ingest_sources(
                 bar.close()
             if writer.num_episodes == first_episode:
                 raise IngestError(f"source {reader.name!r} ({reader.path}) holds no episodes")
+            warnings = list(getattr(reader, "warnings", []) or [])
+            for warning in warnings:
+                log(f"warning: {warning}")
             source_rows.append(
                 {
                     "name": reader.name,
@@ -365,6 +379,7 @@ def ingest_sources(
                     "skipped_features": dict(reader.skipped),
                     "dropped_features": dropped,
                     "dropped_why": dropped_why,
+                    "warnings": warnings,
                     "metadata": dict(reader.metadata),
                 }
             )
@@ -378,6 +393,13 @@ def ingest_sources(
         task_dataset[task_index[task]] = si
     for si, row in enumerate(source_rows):
         row["tasks"] = sorted(task_index[t] for t in source_tasks[si])
+        if source_task_ids[si]:
+            # store task number -> the source's task numbers (LeRobot task_index); JSON keys
+            # are strings
+            row["source_task_index"] = {
+                str(task_index[t]): sorted(ids)
+                for t, ids in sorted(source_task_ids[si].items(), key=lambda kv: task_index[kv[0]])
+            }
     sidecar = {
         "format": _SIDECAR_FORMAT,
         "version": _SIDECAR_VERSION,

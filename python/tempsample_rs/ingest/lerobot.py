@@ -190,7 +190,16 @@ class LeRobotReader:
 
     Attributes are those of :class:`~tempsample_rs.ingest.combine.SourceReader`; ``metadata``
     holds ``fps``, ``codebase_version``, ``robot_type``, ``tasks`` and (after reading)
-    ``multi_task_episodes``, the source episodes whose frames name more than one task.
+    ``multi_task_episodes``, the source episodes whose frames name more than one task. A
+    store has one task per episode, so such an episode is labelled with its first frame's
+    task; ``warnings`` (printed by ``tempsample ingest`` and kept in the report) says which
+    episodes and how many frames that relabelled.
+
+    Task numbers: the store numbers its tasks by first appearance in episode order (and
+    namespaces their names), so its ``task_index`` is generally not LeRobot's (which
+    ``modify_tasks`` also renumbers). Each episode reports its source ``task_index``;
+    ``sources.json`` keeps the mapping, store task -> LeRobot ``task_index`` values
+    (``source_task_index``).
     """
 
     format = "lerobot"
@@ -280,6 +289,24 @@ class LeRobotReader:
             "tasks": {str(k): v for k, v in sorted(self.tasks.items())},
             "multi_task_episodes": [],
         }
+        self._relabelled: List[Tuple[int, str, int, int, List[str]]] = []
+
+    @property
+    def warnings(self) -> List[str]:
+        """What the user must know about the episodes read so far (relabelled tasks)."""
+        if not self._relabelled:
+            return []
+        frames = sum(r[2] for r in self._relabelled)
+        shown = "; ".join(
+            f"episode {e}: {k} of {n} frames had {', '.join(map(repr, other))}, labelled {task!r}"
+            for e, task, k, n, other in self._relabelled[:5]
+        )
+        more = f"; and {len(self._relabelled) - 5} more" if len(self._relabelled) > 5 else ""
+        return [
+            f"{self.name}: {len(self._relabelled)} episode(s) change task within the episode "
+            f"({frames} frames); a store has one task per episode, so each is labelled with "
+            f"its first frame's task: {shown}{more}"
+        ]
 
     # -- metadata --------------------------------------------------------------------------
 
@@ -438,6 +465,8 @@ class LeRobotReader:
         """Yields the episodes in ``episode_index`` order (see the module docstring)."""
         cached: Optional[Tuple[Path, Dict[str, np.ndarray], Dict[str, np.ndarray]]] = None
         multi = self.metadata["multi_task_episodes"]
+        multi.clear()
+        self._relabelled = []
         for row in self._episodes:
             e = int(row["episode_index"])
             length = int(row["length"])
@@ -497,13 +526,22 @@ class LeRobotReader:
                         f"{int(stop) - start}, but field length = {length}"
                     )
             task = self._task(row, meta, lo, hi, path, e)
+            source_task = int(meta["task_index"][lo]) if "task_index" in meta else None
             if "task_index" in meta and (meta["task_index"][lo:hi] != meta["task_index"][lo]).any():
                 multi.append(e)
+                others = meta["task_index"][lo:hi]
+                changed = others != others[0]
+                other = [
+                    self.tasks.get(int(t), f"task_index {int(t)}")
+                    for t in np.unique(others[changed])
+                ]
+                self._relabelled.append((e, task, int(changed.sum()), length, other))
             yield SourceEpisode(
                 task=task,
                 instruction=task,
                 data={k: v[lo:hi] for k, v in data.items()},
                 source_index=e,
+                source_task_index=source_task,
             )
 
     def _task(
