@@ -414,3 +414,42 @@ def test_source_task_index_is_kept(tmp_path, version):
     mapping = combine.read_sources(store)["sources"][0]["source_task_index"]
     assert mapping == {"0": [2], "1": [0], "2": [1]}
     assert report.sources[0]["source_task_index"] == mapping
+
+
+def test_v3_quantile_stats_are_kept(tmp_path):
+    from tempsample_rs.stats import Normalizer
+
+    make_lerobot(tmp_path / "d", "v3.0", EPISODES)
+    q = {
+        "q01": [-1.0, -2.0],
+        "q10": [0.0, 0.0],
+        "q50": [1.0, 1.0],
+        "q90": [2.0, 2.0],
+        "q99": [3.0, 4.0],
+    }
+    stats = {
+        "action": {
+            "mean": [0.5, 0.5],
+            "std": [1.0, 1.0],
+            "min": [-5.0, -5.0],
+            "max": [5.0, 5.0],
+            "count": [28],
+            **q,
+        },
+        "observation.images.top": {"mean": [[[0.5]], [[0.5]], [[0.5]]]},
+        "timestamp": {"mean": [0.1, 0.2]},  # wrong shape: left out
+    }
+    (tmp_path / "d" / "meta" / "stats.json").write_text(json.dumps(stats))
+    combine.ingest_sources(
+        [LeRobotReader(tmp_path / "d", name="k")], tmp_path / "s", progress=False, fsync=False
+    )
+    store = ts.Store.open(tmp_path / "s")
+    kept = combine.source_stats(store)
+    assert set(kept["features"]) == {"action"}
+    assert kept["features"]["action"]["q99"] == [3.0, 4.0]
+    assert kept["features"]["action"]["count"] == 28
+    n = Normalizer(kept, {"action": "quantiles"}, features=store.features)
+    out = n.normalize({"action": np.array([[-1.0, -2.0], [3.0, 4.0]])})["action"]
+    np.testing.assert_allclose(out, [[-1.0, -1.0], [1.0, 1.0]])
+    with pytest.raises(ts.InvalidArgumentError, match="no source 'x'"):
+        combine.source_stats(store, "x")

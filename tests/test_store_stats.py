@@ -364,3 +364,51 @@ def test_dataset_normalize_needs_stats(tmp_path):
     ds = TemperatureSampledDataset(store, 1.0, batch_size=4, total_steps=2, normalize=n)
     x = ds.batch_arrays(0)["observation.state"]
     assert x.min() >= -1 - 1e-5 and x.max() <= 1 + 1e-5
+
+
+# -- quantiles (LeRobot's QUANTILES / QUANTILE10 normalisation) --------------------------------
+
+
+def test_compute_stats_quantiles_match_numpy(written):
+    from tempsample_rs.stats import QUANTILE_KEYS
+
+    path, eps = written
+    store = Store.open(path)
+    stats = compute_stats(store, quantiles=True)
+    probs = list(QUANTILE_KEYS.values())
+    for name in ("observation.state", "action", "joint.ticks", "gripper"):
+        x = np.concatenate([d[name] for _, d in eps]).astype(np.float64)
+        want = np.quantile(x, probs, axis=0)
+        for k, key in enumerate(QUANTILE_KEYS):
+            np.testing.assert_allclose(stats["features"][name][key], want[k], err_msg=key)
+        push = np.concatenate([d[name] for t, d in eps if t == "push"]).astype(np.float64)
+        np.testing.assert_allclose(stats["tasks"]["push"][name]["q99"], np.quantile(push, 0.99, 0))
+    # every feature of at most MAX_TASK_STATS_ELEMENTS elements gets them (this 4x4x3
+    # image too); without quantiles=True the result is unchanged
+    assert "q01" in stats["features"]["observation.image"]
+    assert "q01" not in compute_stats(store)["features"]["action"]
+    # the layout validates with the quantile keys in it
+    from tempsample_rs.stats import validate_stats
+
+    doc = {"format": "tempsample-stats", "version": 1, **json.loads(json.dumps(stats))}
+    validate_stats(doc, store.features, "x")
+    doc["features"]["action"]["q50"] = [1.0]
+    with pytest.raises(StoreCorruptError, match=r"\['action'\]\.q50: has shape"):
+        validate_stats(doc, store.features, "x")
+
+
+def test_quantile_normalisation(written):
+    path, eps = written
+    store = Store.open(path)
+    stats = compute_stats(store, features=["action"], quantiles=True)
+    q = {k: np.asarray(stats["features"]["action"][k]) for k in ("q01", "q10", "q90", "q99")}
+    x = np.concatenate([d["action"] for _, d in eps])
+    for mode, (lo, hi) in (("quantiles", ("q01", "q99")), ("quantile10", ("q10", "q90"))):
+        got = normalize_arrays(stats, {"action": x}, {"action": mode})["action"]
+        want = 2 * (x - q[lo]) / (q[hi] - q[lo]) - 1
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
+        back = unnormalize(stats, {"action": got}, {"action": mode})["action"]
+        np.testing.assert_allclose(back, x, rtol=1e-9, atol=1e-9)
+    # A store's own stats.json has no quantiles: the error says where to get them.
+    with pytest.raises(InvalidArgumentError, match=r"compute_stats\(store, quantiles=True\)"):
+        Normalizer(store.stats, {"action": "quantiles"}, features=store.features)

@@ -17,8 +17,14 @@ elements per frame: per-pixel statistics of images per task would make the file 
 
 - :func:`compute_stats` computes the same dict from the data (for stores written before
   statistics existed, or to check them); chunk per episode, merged with Chan et al.'s formula.
+- Quantiles (``q01``, ``q10``, ``q50``, ``q90``, ``q99``, the keys of LeRobot v3's
+  ``stats.json``) are not in the writer's file: ``compute_stats(store, quantiles=True)``
+  computes them exactly (features of at most ``MAX_TASK_STATS_ELEMENTS`` elements), and a
+  LeRobot v3 import keeps the source's (:func:`tempsample_rs.ingest.combine.source_stats`).
 - :func:`normalize_arrays` / :func:`unnormalize` apply or undo ``"mean_std"`` (``(x - mean) /
-  max(std, eps)``) or ``"min_max"`` (``2 (x - min) / max(max - min, eps) - 1``, to [-1, 1]),
+  max(std, eps)``), ``"min_max"`` (``2 (x - min) / max(max - min, eps) - 1``, to [-1, 1]),
+  or LeRobot's ``"quantiles"`` (the same with ``q01`` / ``q99``) and ``"quantile10"``
+  (``q10`` / ``q90``),
   vectorised over a whole batch (``[B, ...]`` or windows ``[B, T, ...]``: the statistics
   broadcast over the leading axes). Policies call :func:`unnormalize` on predicted actions.
 - :class:`Normalizer` precomputes both for repeated use (``TemperatureSampledDataset``'s
@@ -38,6 +44,7 @@ from tempsample_rs.errors import InvalidArgumentError, StoreCorruptError, Unknow
 
 __all__ = [
     "DEFAULT_EPS",
+    "QUANTILE_KEYS",
     "MAX_TASK_STATS_ELEMENTS",
     "NORMALIZE_MODES",
     "Normalizer",
@@ -49,8 +56,16 @@ __all__ = [
     "unnormalize",
 ]
 
-#: Normalisation modes.
-NORMALIZE_MODES = ("mean_std", "min_max")
+#: Normalisation modes (``quantiles`` / ``quantile10``: LeRobot's QUANTILES / QUANTILE10).
+NORMALIZE_MODES = ("mean_std", "min_max", "quantiles", "quantile10")
+#: Quantile statistics, as LeRobot v3 names them, and the probabilities they stand for.
+QUANTILE_KEYS = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
+#: The statistics each mode maps to [-1, 1] (``mean_std`` uses mean and std).
+_MODE_BOUNDS = {
+    "min_max": ("min", "max"),
+    "quantiles": ("q01", "q99"),
+    "quantile10": ("q10", "q90"),
+}
 #: Floor of ``std`` (``mean_std``) and of ``max - min`` (``min_max``), so constant elements
 #: map to 0 (``mean_std``) or -1 (``min_max``) instead of dividing by zero.
 DEFAULT_EPS = 1e-8
@@ -70,8 +85,9 @@ def moments_of(rows: np.ndarray) -> Moments:
     """Exact two-pass moments of ``rows`` (``[T, ...]``), per element, in float64."""
     x = np.asarray(rows).astype(np.float64, copy=False)
     n = x.shape[0]
-    mean = x.mean(axis=0)
-    m2 = np.square(x - mean).sum(axis=0)
+    with np.errstate(invalid="ignore"):  # NaN / inf (allow_nan stores) give NaN, as intended
+        mean = x.mean(axis=0)
+        m2 = np.square(x - mean).sum(axis=0)
     return n, mean, m2, x.min(axis=0), x.max(axis=0)
 
 
@@ -113,12 +129,18 @@ def _entry(m: Moments) -> Dict[str, Any]:
     }
 
 
-def compute_stats(store: Any, features: Optional[Iterable[str]] = None) -> Stats:
+def compute_stats(
+    store: Any, features: Optional[Iterable[str]] = None, quantiles: bool = False
+) -> Stats:
     """The statistics of ``store`` (same layout as :attr:`Store.stats`), computed from its data.
 
     Reads every frame once, one episode at a time (each episode is a chunk; chunks are merged
     with Chan et al.'s formula in float64). Use it for stores written before ``stats.json``
     existed or with ``stats=False``, or to cross-check the stored numbers.
+
+    ``quantiles=True`` adds ``q01``, ``q10``, ``q50``, ``q90``, ``q99`` (exact, numpy's linear
+    interpolation) overall and per task, for features of at most ``MAX_TASK_STATS_ELEMENTS``
+    elements; it holds those features' values in memory (frames x elements, their dtype).
     """
     specs = store.features
     names = list(specs) if features is None else list(features)
@@ -139,6 +161,7 @@ def compute_stats(store: Any, features: Optional[Iterable[str]] = None) -> Stats
         {n: empty(n) for n in names if per_task_ok[n]} for _ in range(store.num_tasks)
     ]
     starts, lengths, tasks = store.episode_starts, store.episode_lengths, store.episode_tasks
+    kept: Dict[str, List[np.ndarray]] = {n: [] for n in names if quantiles and per_task_ok[n]}
     for start, length, task in zip(starts.tolist(), lengths.tolist(), tasks.tolist()):
         batch = store.gather(np.arange(start, start + length, dtype=np.int64), features=names)
         for n in names:
@@ -146,13 +169,34 @@ def compute_stats(store: Any, features: Optional[Iterable[str]] = None) -> Stats
             overall[n] = merge_moments(overall[n], m)
             if per_task_ok[n]:
                 per_task[task][n] = merge_moments(per_task[task][n], m)
-    return {
+            if n in kept:
+                kept[n].append(batch[n])
+    out = {
         "features": {n: _entry(overall[n]) for n in names},
         "tasks": {
             name: {n: _entry(m) for n, m in per_task[i].items()}
             for i, name in enumerate(store.task_names)
         },
     }
+    frame_tasks = np.repeat(tasks, lengths)
+    for n, parts in kept.items():
+        values = np.concatenate(parts)
+        out["features"][n].update(_quantiles(values))
+        for i, name in enumerate(store.task_names):
+            mine = values[frame_tasks == i]
+            if len(mine):
+                out["tasks"][name][n].update(_quantiles(mine))
+    return out
+
+
+def _quantiles(values: np.ndarray) -> Dict[str, Any]:
+    """``q01`` .. ``q99`` of ``values`` (``[N, ...]``) per element; ``None`` where an element
+    holds NaN (as the other statistics)."""
+    x = values.astype(np.float64, copy=False)
+    with np.errstate(invalid="ignore"):
+        q = np.quantile(x, list(QUANTILE_KEYS.values()), axis=0)
+    bad = ~np.isfinite(x).all(axis=0)
+    return {key: _nested(np.where(bad, np.nan, q[k])) for k, key in enumerate(QUANTILE_KEYS)}
 
 
 def validate_stats(doc: Any, features: Mapping[str, Mapping[str, Any]], where: str) -> Stats:
@@ -188,6 +232,18 @@ def validate_stats(doc: Any, features: Mapping[str, Mapping[str, Any]], where: s
                     got = np.shape(np.asarray(entry[key], dtype=np.float64))
                 except (KeyError, TypeError, ValueError):
                     raise bad(f"{field}[{name!r}].{key}", "is missing or not numbers") from None
+                if got != shape:
+                    raise bad(
+                        f"{field}[{name!r}].{key}",
+                        f"has shape {list(got)}, the feature has shape {list(shape)}",
+                    )
+            for key in QUANTILE_KEYS:  # optional (compute_stats(quantiles=True), LeRobot)
+                if key not in entry:
+                    continue
+                try:
+                    got = np.shape(np.asarray(entry[key], dtype=np.float64))
+                except (TypeError, ValueError):
+                    raise bad(f"{field}[{name!r}].{key}", "is not numbers") from None
                 if got != shape:
                     raise bad(
                         f"{field}[{name!r}].{key}",
@@ -282,7 +338,20 @@ class Normalizer:
                     f"normalize: feature {name!r} has no statistics "
                     f"(stats hold: {', '.join(per_feature) or 'nothing'})"
                 )
-            arrays = {k: np.asarray(entry[k], dtype=np.float64) for k in _STAT_KEYS}
+            used = ("mean", "std") if m == "mean_std" else _MODE_BOUNDS[m]
+            missing = [k for k in used if k not in entry]
+            if missing:
+                raise InvalidArgumentError(
+                    f"normalize: mode {m!r} needs {', '.join(missing)} of feature {name!r}, "
+                    "which the statistics lack; quantiles are not in a store's stats.json: "
+                    "use Normalizer(compute_stats(store, quantiles=True), mode), or the "
+                    "source's (tempsample_rs.ingest.combine.source_stats) for a LeRobot v3 "
+                    "import"
+                )
+            arrays = {
+                k: np.asarray(entry[k] if entry[k] is not None else np.nan, dtype=np.float64)
+                for k in used
+            }
             shape = tuple(schema[name]["shape"])
             for k, a in arrays.items():
                 if a.shape != shape:
@@ -290,7 +359,6 @@ class Normalizer:
                         f"normalize: stats of {name!r} ({k}) have shape {list(a.shape)}, "
                         f"the feature has shape {list(shape)}"
                     )
-            used = ("mean", "std") if m == "mean_std" else ("min", "max")
             for k in used:
                 if not np.isfinite(arrays[k]).all():
                     raise InvalidArgumentError(
@@ -300,8 +368,9 @@ class Normalizer:
             if m == "mean_std":
                 offset, scale = arrays["mean"], np.maximum(arrays["std"], self.eps)
             else:
-                r = np.maximum(arrays["max"] - arrays["min"], self.eps)
-                offset, scale = arrays["min"] + r / 2, r / 2
+                lo, hi = (arrays[k] for k in _MODE_BOUNDS[m])
+                r = np.maximum(hi - lo, self.eps)
+                offset, scale = lo + r / 2, r / 2
             self._offset[name], self._scale[name] = offset, scale
         self._typed: Dict[Tuple[str, str], Tuple[np.ndarray, np.ndarray]] = {}
 

@@ -64,6 +64,7 @@ __all__ = [
     "mixture_over_sources",
     "read_sources",
     "run_cli",
+    "source_stats",
     "task_datasets",
 ]
 
@@ -489,6 +490,45 @@ def read_sources(store: Any) -> Optional[Dict[str, Any]]:
     if npy.exists():
         meta["source_episodes"] = np.load(npy, allow_pickle=False)
     return meta
+
+
+def source_stats(store: Any, source: Union[None, int, str] = None) -> Dict[str, Any]:
+    """A source's own statistics as the importer kept them (LeRobot ``meta/stats.json``:
+    mean, std, min, max and, from v3, the quantiles ``q01`` .. ``q99``), in the layout of
+    :attr:`Store.stats <tempsample_rs.Store.stats>` (``{"features": {name: {...}}}``), so
+    ``Normalizer(source_stats(store), "quantiles", features=store.features)`` normalises as
+    LeRobot's QUANTILES mode does. ``source``: the source's name or number (needed when the
+    store has several).
+
+    Raises:
+        InvalidArgumentError: no such source, several sources and none named, or a source
+            that recorded no statistics.
+    """
+    st = _store(store)
+    meta = read_sources(st)
+    rows = (meta or {}).get("sources", [])
+    if source is None:
+        if len(rows) != 1:
+            raise InvalidArgumentError(
+                f"the store has {len(rows)} sources; name one: "
+                + ", ".join(r.get("name", "?") for r in rows)
+            )
+        row = rows[0]
+    else:
+        found = [r for i, r in enumerate(rows) if source == i or source == r.get("name")]
+        if not found:
+            raise InvalidArgumentError(
+                f"no source {source!r}; the store has: "
+                + (", ".join(r.get("name", "?") for r in rows) or "none (no sources.json)")
+            )
+        row = found[0]
+    stats = row.get("metadata", {}).get("stats")
+    if not stats:
+        raise InvalidArgumentError(
+            f"source {row.get('name')!r} recorded no statistics (LeRobot meta/stats.json); "
+            "use tempsample_rs.stats.compute_stats(store, quantiles=True)"
+        )
+    return {"features": {n: dict(v) for n, v in stats.items()}}
 
 
 def task_datasets(store: Any) -> Tuple[List[str], np.ndarray]:

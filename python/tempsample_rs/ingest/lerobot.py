@@ -289,6 +289,9 @@ class LeRobotReader:
             "tasks": {str(k): v for k, v in sorted(self.tasks.items())},
             "multi_task_episodes": [],
         }
+        stats = self._load_stats()
+        if stats:
+            self.metadata["stats"] = stats
         self._relabelled: List[Tuple[int, str, int, int, List[str]]] = []
 
     @property
@@ -309,6 +312,42 @@ class LeRobotReader:
         ]
 
     # -- metadata --------------------------------------------------------------------------
+
+    def _load_stats(self) -> Dict[str, Dict[str, Any]]:
+        """The source's ``meta/stats.json`` for the imported features (LeRobot v3 adds the
+        quantiles ``q01`` .. ``q99`` that its QUANTILES / QUANTILE10 normalisation uses),
+        kept as it is: the store's own statistics have no quantiles. Entries whose shape is
+        not the feature's are left out."""
+        path = self.path / "meta" / "stats.json"
+        if not path.is_file():
+            return {}
+        doc = _load_json(path)
+        if not isinstance(doc, dict):
+            raise IngestError(f"{path}: expected an object of feature -> statistics")
+        keys = ("mean", "std", "min", "max", "q01", "q10", "q50", "q90", "q99")
+        out: Dict[str, Dict[str, Any]] = {}
+        for name, spec in self.features.items():
+            entry = doc.get(name)
+            if not isinstance(entry, dict):
+                continue
+            kept: Dict[str, Any] = {}
+            for key in keys:
+                if key not in entry:
+                    continue
+                try:
+                    value = np.asarray(entry[key], dtype=np.float64)
+                except (TypeError, ValueError):
+                    continue
+                if list(value.shape) == list(spec["shape"]):
+                    kept[key] = value.tolist()
+            count = entry.get("count")
+            if isinstance(count, list) and len(count) == 1:
+                count = count[0]
+            if isinstance(count, int) and not isinstance(count, bool):
+                kept["count"] = count
+            if kept:
+                out[name] = kept
+        return out
 
     def _load_tasks(self) -> Dict[int, str]:
         meta = self.path / "meta"
