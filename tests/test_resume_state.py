@@ -295,3 +295,31 @@ def test_workers_must_resume_at_consecutive_steps(small_store, loader_state):
     make_ds(small_store).load_state_dict(_worker(bad, 0))  # alone it is a valid state
     with pytest.raises(ts.ResumeStateError, match="consecutive steps"):
         make_ds(small_store).check_loader_state(bad)
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_sampler_in_stateful_dataloader_resumes_exactly_across_epochs(workers):
+    sdl = pytest.importorskip("torchdata.stateful_dataloader")
+    episode, task = episodes()
+    frames = torch.utils.data.TensorDataset(torch.arange(len(episode)))
+
+    def loader():
+        s = TemperatureSampler(episode, task, "cosine:1:5", 48, batch_size=8, seed=2, num_epochs=3)
+        return sdl.StatefulDataLoader(frames, batch_size=8, sampler=s, num_workers=workers)
+
+    def run(ld, epochs):
+        return [[b[0].tolist() for b in ld] for _ in range(epochs)]
+
+    full = sum(run(loader(), 3), [])  # 3 epochs of 6 batches, epochs advancing by themselves
+    assert full[:6] != full[6:12]
+    ld = loader()
+    first = run(ld, 1)[0]
+    it = iter(ld)  # epoch 1
+    seen = [next(it)[0].tolist() for _ in range(2)]
+    state = ld.state_dict()
+    del it
+    assert first + seen == full[:8]
+    back = loader()
+    back.load_state_dict(state)
+    rest = run(back, 2)  # the rest of epoch 1, then epoch 2
+    assert rest[0] == full[8:12] and rest[1] == full[12:18]
