@@ -132,7 +132,7 @@ VERIFY_REPLAY_SAMPLES = 1 << 22
 _CURSOR_SIGMAS = 8.0
 #: The statistical test evaluates one probability vector per schedule segment; past this
 #: many (segments x tasks) numbers it is skipped.
-_MAX_EXPECTATION_CELLS = 1 << 24
+_MAX_EXPECTATION_CELLS = 1 << 22
 
 
 def _seal(state: Dict[str, Any]) -> Dict[str, Any]:
@@ -192,18 +192,16 @@ def _expected_draws(sampler: IndexSampler, position: int) -> Optional[tuple]:
     segments = -(-inside // seg) + (1 if position > total else 0)
     if segments * sampler.num_tasks > _MAX_EXPECTATION_CELLS:
         return None
-    mean = np.zeros(sampler.num_tasks)
-    var = np.zeros(sampler.num_tasks)
-    for first in range(0, inside, seg):
-        p = sampler.probabilities_at(first)
-        n = min(first + seg, inside) - first
-        mean += n * p
-        var += n * p * (1 - p)
+    firsts = list(range(0, inside, seg))
+    counts = [min(first + seg, inside) - first for first in firsts]
     if position > total:  # past the end the last segment's probabilities hold
-        p = sampler.probabilities_at(total)
-        mean += (position - total) * p
-        var += (position - total) * p * (1 - p)
-    return mean, var
+        firsts.append(total)
+        counts.append(position - total)
+    if not firsts:
+        return np.zeros(sampler.num_tasks), np.zeros(sampler.num_tasks)
+    p = np.stack([sampler.probabilities_at(g) for g in firsts])
+    n = np.asarray(counts, dtype=np.float64)
+    return n @ p, n @ (p * (1 - p))
 
 
 def _install_cursors(
