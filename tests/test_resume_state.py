@@ -323,3 +323,20 @@ def test_sampler_in_stateful_dataloader_resumes_exactly_across_epochs(workers):
     back.load_state_dict(state)
     rest = run(back, 2)  # the rest of epoch 1, then epoch 2
     assert rest[0] == full[8:12] and rest[1] == full[12:18]
+
+
+def test_check_loader_state_without_workers(small_store):
+    sdl = pytest.importorskip("torchdata.stateful_dataloader")
+    loader = sdl.StatefulDataLoader(make_ds(small_store), batch_size=None, num_workers=0)
+    it = iter(loader)
+    for _ in range(3):
+        next(it)
+    state = loader.state_dict()
+    assert state["dataset_state"]["step"] == 3
+    make_ds(small_store).check_loader_state(state)
+    bad = copy.deepcopy(state)
+    bad["dataset_state"]["step"] = True
+    with pytest.raises(ts.ResumeStateError, match="'step' must be an integer"):
+        make_ds(small_store).check_loader_state(bad)
+    with pytest.raises(ts.ResumeStateError, match="loader state must be a dict"):
+        make_ds(small_store).check_loader_state("x")
