@@ -358,6 +358,11 @@ def _merge_sidecars(
                         "source's order)"
                     )
                 merged = rows[target]
+                if row.get("warnings"):
+                    merged["warnings"] = list(merged.get("warnings", [])) + list(row["warnings"])
+                for g, ids in _global_task_ids(p, row, task_index).items():
+                    have = merged.setdefault("source_task_index", {}).get(g, [])
+                    merged["source_task_index"][g] = sorted(set(have) | set(ids))
                 merged["episodes"][1] = episode_base[pi] + int(row["episodes"][1])
                 merged["frames"][1] = frame_base[pi] + int(row["frames"][1])
                 for k in unit.get("additive", ()):
@@ -375,6 +380,8 @@ def _merge_sidecars(
                 open_units[key] = [len(rows), count, int(unit["index"])]
                 if "dropped_why" in unit:
                     row["dropped_why"] = dict(unit["dropped_why"])
+            if "source_task_index" in row:
+                row["source_task_index"] = _global_task_ids(p, row, task_index)
             row["episodes"] = [episode_base[pi] + int(x) for x in row["episodes"]]
             row["frames"] = [frame_base[pi] + int(x) for x in row["frames"]]
             row["metadata"] = json.loads(json.dumps(row.get("metadata", {})))
@@ -393,6 +400,10 @@ def _merge_sidecars(
             "(give the parts NAME=PART, or re-ingest one with another --dataset-name)"
         )
     for r in rows:
+        if "source_task_index" in r:  # in store task order, as ingest_sources writes it
+            r["source_task_index"] = dict(
+                sorted(r["source_task_index"].items(), key=lambda kv: int(kv[0]))
+            )
         r["num_episodes"] = int(r["episodes"][1] - r["episodes"][0])
         r["num_frames"] = int(r["frames"][1] - r["frames"][0])
     # A source's tasks are those its episodes have (without namespaces sources may share one;
@@ -411,6 +422,18 @@ def _merge_sidecars(
         "sources": rows,
     }
     return sidecar, np.concatenate(pairs).astype(np.int64).reshape(-1, 2)
+
+
+def _global_task_ids(
+    part: _Part, row: Mapping[str, Any], task_index: Mapping[str, int]
+) -> Dict[str, List[int]]:
+    """A part's ``source_task_index`` (keyed by the part's task numbers) keyed by the
+    assembled store's task numbers."""
+    out: Dict[str, List[int]] = {}
+    for local, ids in (row.get("source_task_index") or {}).items():
+        name = part.manifest["tasks"][int(local)]["name"]
+        out[str(task_index[_task_name(part, name)])] = sorted(int(i) for i in ids)
+    return out
 
 
 def _task_name(part: _Part, name: str) -> str:
