@@ -28,6 +28,9 @@ TINY = [
 ]  # fmt: skip
 
 
+V1 = ["--suite", "v1", *TINY]
+
+
 def _experiment(argv):
     """``tempsample experiment panda ...`` through the CLI when the shared ``experiment`` command
     is in the tree; otherwise through this module's own ``add_parser`` (same function)."""
@@ -42,18 +45,18 @@ def _experiment(argv):
 @pytest.fixture(scope="module")
 def experiment(tmp_path_factory):
     root = tmp_path_factory.mktemp("panda")
-    argv = [*TINY, "--out", str(root / "docs"), "--cache-dir", str(root / "cache")]
+    argv = [*V1, "--out", str(root / "docs"), "--cache-dir", str(root / "cache")]
     assert _experiment(argv) == 0
     return root, argv
 
 
 def test_experiment_writes_page_plot_and_runs(experiment, capsys):
     root, _ = experiment
-    page = (root / "docs" / "panda.md").read_text()
-    assert "tempsample experiment panda --tasks press_button,open_drawer" in page
+    page = (root / "docs" / "panda-v1.md").read_text()
+    assert "tempsample experiment panda --suite v1 --tasks press_button,open_drawer" in page
     assert "| random | " in page and "| cosine_warm | " in page
     assert "Wilson 95%" in page and "low mean" in page
-    assert (root / "docs" / "panda.png").stat().st_size > 1000
+    assert (root / "docs" / "panda-v1.png").stat().st_size > 1000
     runs = sorted((root / "cache" / "runs").glob("*_seed*.json"))
     assert len(runs) == 2
     record = json.loads(runs[0].read_text())
@@ -70,7 +73,7 @@ def test_rerun_reuses_cached_runs(experiment, capsys):
     assert _experiment(argv) == 0
     after = {p.name: p.stat().st_mtime_ns for p in (root / "cache" / "runs").glob("*_seed*")}
     assert before == after
-    page = (root / "docs" / "panda.md").read_text()
+    page = (root / "docs" / "panda-v1.md").read_text()
     assert "2 reused from the cache; the invocation that trained the last 2 of them took" in page
 
 
@@ -142,7 +145,7 @@ def test_remix_sampler_learns_weights_and_reports_them(experiment):
         "6",
     ]
     assert _experiment(argv) == 0
-    page = (root / "docs" / "panda.md").read_text()
+    page = (root / "docs" / "panda-v1.md").read_text()
     assert "| remix | " in page and "### ReMix" in page and "low-resource share" in page
     assert "--samplers random,remix" in page and "--remix-bins 8" in page
     records = [
@@ -169,7 +172,7 @@ def test_runs_of_another_sampler_format_are_not_reused(experiment, tmp_path, mon
     root, argv = experiment
     cache = tmp_path / "cache"
     shutil.copytree(root / "cache", cache)
-    argv = [*TINY, "--out", str(tmp_path / "docs"), "--cache-dir", str(cache)]
+    argv = [*V1, "--out", str(tmp_path / "docs"), "--cache-dir", str(cache)]
     before = set((cache / "runs").glob("*_seed*.json"))
     monkeypatch.setattr(panda, "SAMPLER_FORMAT", panda.SAMPLER_FORMAT + 1)
     assert _experiment(argv) == 0

@@ -54,9 +54,10 @@ def test_task_list_is_fixed():
         "press_button",
         "open_drawer",
         "close_drawer",
+        "pick_place_side",
     )
-    assert [t.index for t in TASKS] == list(range(7))
-    assert [t.high_resource for t in TASKS] == [True] * 3 + [False] * 4
+    assert [t.index for t in TASKS] == list(range(8))
+    assert [t.high_resource for t in TASKS] == [True] * 3 + [False] * 5
     assert all(t.instruction and t.horizon > 0 for t in TASKS)
     assert get_task("push_puck") is TASKS[3] and get_task(3) is TASKS[3]
 
@@ -159,6 +160,18 @@ def test_expert_success_rate(envs, task):
     assert wins / EXPERT_EPISODES >= 0.95, (task, wins, lengths)
     # Horizons are ~2-3x the expert's episode length.
     assert max(lengths) < env.horizon
+
+
+def test_side_marker_lies_outside_the_object_region(envs):
+    # pick_place_side: the same draw as pick_place_goal's, mapped beside the cabinet, and shown.
+    from tempsample_rs.sim.tasks import OBS_LAYOUT
+
+    env = envs["pick_place_side"]
+    for seed in range(5):
+        goal = env.reset(seed=seed)[OBS_LAYOUT["goal_pos"]]
+        assert 0.32 <= goal[0] <= 0.44 and -0.34 <= goal[1] <= -0.20
+        marker = env.model.body_pos[env._goal_body]
+        assert marker[2] == 0.0 and np.allclose(marker[:2], goal[:2])
 
 
 def test_success_is_latched():

@@ -87,7 +87,9 @@ class PolicyConfig:
         execute: actions of a chunk executed before re-planning (1 .. chunk).
         hidden, layers: MLP width and number of hidden layers.
         lr, weight_decay: AdamW; the learning rate warms up linearly over ``warmup_steps`` and
-            then follows a cosine to ``lr * final_lr_fraction``.
+            then follows ``lr_schedule``: ``"cosine"`` (to ``lr * final_lr_fraction`` at the
+            last step) or ``"constant"`` (``lr`` to the end, as in the temperature-sampling
+            paper).
         batch_size, steps: samples per step and training length in steps.
         loss: ``"l1"`` or ``"mse"``.
         obs_noise: std of Gaussian noise added to the normalised observations in training
@@ -110,6 +112,7 @@ class PolicyConfig:
     weight_decay: float = 1e-4
     warmup_steps: int = 100
     final_lr_fraction: float = 0.1
+    lr_schedule: str = "cosine"
     batch_size: int = 256
     steps: int = 3000
     loss: str = "l1"
@@ -134,6 +137,10 @@ class PolicyConfig:
                 raise InvalidArgumentError(
                     f"PolicyConfig.relative holds [a, b, width] int triples >= 0, got {triple!r}"
                 )
+        if self.lr_schedule not in ("cosine", "constant"):
+            raise InvalidArgumentError(
+                f"PolicyConfig.lr_schedule must be 'cosine' or 'constant', got {self.lr_schedule!r}"
+            )
         if not self.lr > 0 or self.warmup_steps < 0 or self.obs_noise < 0:
             raise InvalidArgumentError("PolicyConfig: lr must be > 0, warmup and noise >= 0")
         return self
@@ -375,6 +382,8 @@ def _lr_at(step: int, config: PolicyConfig) -> float:
     # A pure function of the step, so a resumed run needs no scheduler state.
     if config.warmup_steps and step < config.warmup_steps:
         return config.lr * (step + 1) / config.warmup_steps
+    if config.lr_schedule == "constant":
+        return config.lr
     span = max(1, config.steps - config.warmup_steps)
     t = min(1.0, (step - config.warmup_steps) / span)
     low = config.lr * config.final_lr_fraction
@@ -668,7 +677,8 @@ def evaluate_policy(
     *,
     progress: Optional[Callable[[str, float], None]] = None,
 ) -> Dict[str, Dict[str, Any]]:
-    """Success of a policy on sim tasks: ``{task: {"successes", "episodes", "rate", "lengths"}}``.
+    """Success of a policy on sim tasks: ``{task: {"successes", "episodes", "rate", "lengths",
+    "outcomes"}}`` (``outcomes``: per-episode success, 1 or 0, in episode order).
 
     Episode k of every task starts from ``seed + k`` (default ``EVAL_SEED``), the same initial
     states for every policy.
@@ -686,6 +696,7 @@ def evaluate_policy(
             "episodes": int(episodes),
             "rate": float(rate),
             "lengths": [int(e["length"]) for e in eps],
+            "outcomes": [int(e["success"]) for e in eps],
         }
         if progress is not None:
             progress(task, float(rate))

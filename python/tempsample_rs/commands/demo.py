@@ -1,11 +1,13 @@
 """``tempsample demo``: the whole pipeline on the simulated Franka Panda, in a few minutes, offline.
 
-Scripted experts record an imbalanced set of MCAP demos (many pick-and-place, few of the other
-tasks) -> ``ingest mcap`` builds a store -> two BC policies are trained through
+Scripted experts record an imbalanced set of MCAP demos on the placing suite (many for two
+high-resource placing tasks, few for two low-resource ones, plus a few held-out demos per task)
+-> ``ingest mcap`` builds the stores -> two BC policies are trained through
 ``TemperatureSampledDataset`` with the same budget, one sampling frames at random (tau = 1), one
-with the paper's cosine warming schedule (tau 1 -> 5) -> both are rolled out in the sim -> the
-per-task success table. A reduced version of ``tempsample experiment panda`` (fewer demos, steps,
-seeds and episodes); everything goes under ``--out`` (default ``runs/demo``), nothing is
+with the paper's cosine warming schedule (tau 1 -> 5), with the held-out BC loss per task on the
+way -> both are rolled out in the sim -> the per-task success table. A reduced version of
+``tempsample experiment panda`` (fewer demos, steps and episodes, one seed: it shows the pipeline,
+it cannot compare samplers); everything goes under ``--out`` (default ``runs/demo``), nothing is
 downloaded. Re-running reuses what is there (``--fresh`` starts over).
 """
 
@@ -22,14 +24,17 @@ __all__ = ["add_parser", "run"]
 def _defaults():
     from tempsample_rs.experiments.panda import PandaConfig
 
-    # Sized for <= ~5 minutes on a 2-core machine: 50 / 5 demos keeps the 10:1 imbalance of the
-    # full experiment's 200 / 10 at a quarter of the recording time.
+    # Sized for a few minutes on a 2-core machine: 50 / 5 demos keeps the 10:1 imbalance at a
+    # quarter of the full experiment's recording; one curve point, 3 held-out demos per task.
     return PandaConfig(
         demos_high=50,
         demos_low=5,
         samplers=("random", "cosine_warm"),
         seeds=(0,),
         episodes=10,
+        curve_points=(0.5,),
+        curve_episodes=5,
+        val_demos=3,
         steps=3000,
     )
 
@@ -59,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
     )
 
     t0 = time.perf_counter()
-    config = config_from_args(args)
+    config = config_from_args(args, _defaults())
     if args.fresh:
         shutil.rmtree(args.out, ignore_errors=True)
     counts = config.demo_counts()
@@ -85,8 +90,9 @@ def run(args: argparse.Namespace) -> int:
         wall,
         name="results",
         title="tempsample demo: random vs cosine-warming sampling on the Panda (reduced scale)",
-        note="A reduced-scale run (few demos, steps, seeds, episodes): expect wide intervals. "
-        "The full comparison is `tempsample experiment panda` (docs/results/panda.md).",
+        note="A reduced-scale run of the pipeline (few demos, steps and episodes) that rests on "
+        "one seed: it cannot show whether one sampler is better. The comparison with paired "
+        "seeds is `tempsample experiment panda` (docs/results/panda.md).",
     )
     print("\nsuccess rate (%) per task, [Wilson 95% interval]:\n")
     print(format_table(results, markdown=False))
@@ -94,6 +100,11 @@ def run(args: argparse.Namespace) -> int:
     for s, e in summary.items():
         parts = [f"{g}-resource {_rate(e[g])}" for g in ("high", "low") if e[g] is not None]
         print(f"  {s}: " + ", ".join(parts))
+    print(
+        "\nThis rests on one training seed: the intervals cover evaluation episodes, not the\n"
+        "spread between seeds, so a gap between the two samplers here is not evidence that one\n"
+        "is better. tempsample experiment panda compares them over paired seeds."
+    )
     print(f"\nwrote {page} (and results.png) in {wall:.0f} s", file=sys.stderr)
     return 0
 

@@ -99,26 +99,55 @@ _RUN_FORMAT = "tempsample_rs.experiments.panda.run/1"
 #: Part of every run's cache key: bumped when training changes what a run produces, so runs of
 #: older code are not reused. 2: normalisation by the dataset from ``store.stats`` (checkpoint
 #: format 2) instead of inside the model with statistics of its own pass.
-_TRAINING_VERSION = 2
+#: 3: per-episode outcomes, LR schedule in the policy settings, curves and held-out losses.
+_TRAINING_VERSION = 3
 #: Part of a ``remix`` run's key: bumped when the ReMix stages change.
 _REMIX_VERSION = 1
 
 
+#: Samplers trained on every seed of ``PandaConfig.seeds`` (the paired endpoints compare them);
+#: the others run on ``PandaConfig.other_seeds`` when that is set.
+PAIRED_SAMPLERS: Tuple[str, ...] = ("random", "tau5", "cosine_warm")
+SUITES: Tuple[str, ...] = ("placing", "v1")
+_PLACING_TASKS = ("pick_place_goal", "pick_place_bin", "stack_on_puck", "pick_place_side")
+_V1_TASKS = (
+    "pick_place_goal",
+    "pick_place_bin",
+    "stack_on_puck",
+    "push_puck",
+    "press_button",
+    "open_drawer",
+    "close_drawer",
+)
+
+
 @dataclasses.dataclass
 class PandaConfig:
-    """The experiment's setup.
+    """The experiment's setup (defaults: the ``placing`` suite; :func:`suite_config` gives the
+    defaults of each suite).
 
     Attributes:
-        tasks: sim task names (default all seven).
-        demos_high, demos_low: demonstrations per high-resource (pick-and-place) and per
-            low-resource task.
+        suite: ``"placing"`` (two high-resource placing tasks, two low-resource placing tasks)
+            or ``"v1"`` (three pick-and-place tasks against four short tasks at 10 demos).
+        tasks: sim task names.
+        low_tasks: the low-resource group (a subset of ``tasks``); the rest are high-resource.
+        demos_high, demos_low: training demonstrations per high- and per low-resource task.
+        disjoint_low: each training seed gets its own slice of the low-resource demos (seed s:
+            demos ``s * demos_low`` to ``(s + 1) * demos_low - 1`` of the recorded pool), so seeds
+            are independent replicates; otherwise every seed trains on the same demos.
         samplers: names from :data:`SAMPLERS`.
-        seeds: training seeds (model init, noise, sample stream).
-        episodes: evaluation episodes per task per seed (seeds ``eval_seed + k``).
+        seeds: training seeds (model init, noise, sample stream, low-resource demo slice).
+        other_seeds: seeds of the samplers outside :data:`PAIRED_SAMPLERS` (``None``: ``seeds``).
+        episodes: final evaluation episodes per task per seed (seeds ``eval_seed + k``).
+        curve_points: fractions of training at which the policy is also evaluated, on the first
+            ``curve_episodes`` (at most ``episodes``) of the same initial states.
+        val_demos: held-out demos per task (seeds from ``val_seed``, never trained on) whose
+            per-task BC loss is computed every ``val_every`` steps; 0 disables.
         unimax_epochs: UniMax's cap on epochs per task.
         demo_seed: first demo seed.
-        steps, obs_horizon, batch_size, hidden, layers, chunk, execute, lr, obs_noise: the policy's
-            :class:`~tempsample_rs.policy.PolicyConfig` fields.
+        steps, obs_horizon, batch_size, hidden, layers, chunk, execute, lr, lr_schedule,
+            obs_noise: the policy's :class:`~tempsample_rs.policy.PolicyConfig` fields
+            (``lr_schedule``: ``"constant"`` after the warm-up, as in the paper, or ``"cosine"``).
         relative: give the policy the object-minus-gripper and goal-minus-object differences of
             :data:`RELATIVE_FEATURES` as extra inputs.
         remix_steps, remix_bins, remix_eta, remix_smoothing, remix_val_fraction,
@@ -127,20 +156,21 @@ class PandaConfig:
             policy's settings, with ``remix_steps`` steps each; 0: ``steps``).
     """
 
-    tasks: Tuple[str, ...] = (
-        "pick_place_goal",
-        "pick_place_bin",
-        "stack_on_puck",
-        "push_puck",
-        "press_button",
-        "open_drawer",
-        "close_drawer",
-    )
+    suite: str = "placing"
+    tasks: Tuple[str, ...] = _PLACING_TASKS
+    low_tasks: Tuple[str, ...] = ("stack_on_puck", "pick_place_side")
     demos_high: int = 200
-    demos_low: int = 10
+    demos_low: int = 25
+    disjoint_low: bool = True
     samplers: Tuple[str, ...] = MAIN_SAMPLERS
-    seeds: Tuple[int, ...] = (0, 1, 2)
-    episodes: int = 20
+    seeds: Tuple[int, ...] = (0, 1, 2, 3, 4, 5)
+    other_seeds: Optional[Tuple[int, ...]] = None
+    episodes: int = 40
+    curve_points: Tuple[float, ...] = (0.25, 0.5, 0.75)
+    curve_episodes: int = 10
+    val_demos: int = 10
+    val_every: int = 500
+    val_seed: int = 900_000
     eval_seed: int = 1_000_000
     unimax_epochs: float = 100.0
     demo_seed: int = 0
@@ -155,6 +185,7 @@ class PandaConfig:
     chunk: int = 8
     execute: int = 4
     lr: float = 1e-3
+    lr_schedule: str = "constant"
     obs_noise: float = 0.0
     relative: bool = True
     remix_steps: int = 0
@@ -163,6 +194,16 @@ class PandaConfig:
     remix_smoothing: float = 0.05
     remix_val_fraction: float = 0.1
     remix_eval_every: int = 250
+
+    @property
+    def high_tasks(self) -> Tuple[str, ...]:
+        return tuple(t for t in self.tasks if t not in self.low_tasks)
+
+    def seeds_for(self, sampler: str) -> Tuple[int, ...]:
+        """Training seeds of ``sampler``."""
+        if sampler in PAIRED_SAMPLERS or self.other_seeds is None:
+            return self.seeds
+        return self.other_seeds
 
     def remix_settings(self) -> Any:
         from tempsample_rs.experiments.panda_remix import RemixSettings
@@ -193,25 +234,48 @@ class PandaConfig:
             chunk=self.chunk,
             execute=self.execute,
             lr=self.lr,
+            lr_schedule=self.lr_schedule,
             obs_noise=self.obs_noise,
             relative=rel if self.relative else [],
         ).validate()
 
     def demo_counts(self) -> Dict[str, int]:
-        from tempsample_rs.sim.tasks import get_task
-
+        """Training demos to record per task (the whole low-resource pool when disjoint)."""
+        slices = max(max(self.seeds_for(s)) for s in self.samplers) + 1 if self.disjoint_low else 1
         return {
-            t: (self.demos_high if get_task(t).high_resource else self.demos_low)
+            t: (self.demos_low * slices if t in self.low_tasks else self.demos_high)
             for t in self.tasks
         }
 
     def validate(self) -> PandaConfig:
         from tempsample_rs.sim.tasks import get_task
 
+        if self.suite not in SUITES:
+            raise InvalidArgumentError(
+                f"unknown suite {self.suite!r}; expected one of {', '.join(SUITES)}"
+            )
         if not self.tasks:
             raise InvalidArgumentError("tasks must not be empty")
         for t in self.tasks:
             get_task(t)
+        stray = [t for t in self.low_tasks if t not in self.tasks]
+        if stray:
+            raise InvalidArgumentError(
+                f"low-resource tasks {', '.join(stray)} are not among the tasks "
+                f"({', '.join(self.tasks)})"
+            )
+        if any(not 0 < p < 1 for p in self.curve_points):
+            raise InvalidArgumentError(
+                f"curve points are fractions of training in (0, 1), got {self.curve_points}"
+            )
+        if self.curve_points and self.curve_episodes < 1:
+            raise InvalidArgumentError(f"curve episodes must be >= 1, got {self.curve_episodes}")
+        if self.val_demos < 0 or self.val_every < 1:
+            raise InvalidArgumentError("val_demos must be >= 0 and val_every >= 1")
+        if any(s < 0 for s in (*self.seeds, *(self.other_seeds or ()))):
+            raise InvalidArgumentError("seeds must be >= 0")
+        if self.other_seeds is not None and not self.other_seeds:
+            raise InvalidArgumentError("other_seeds must not be empty (None: the same as seeds)")
         for s in self.samplers:
             if s not in SAMPLERS:
                 raise InvalidArgumentError(
@@ -225,6 +289,28 @@ class PandaConfig:
         if "remix" in self.samplers:
             self.remix_settings().validate()
         return self
+
+
+def suite_config(suite: str) -> PandaConfig:
+    """The defaults of a suite: ``placing`` (:class:`PandaConfig`'s own) or ``v1``, the earlier
+    suite and protocol (its pages stay reproducible): seven tasks, 10 low-resource demos shared
+    by three seeds, 20 episodes at the end only, no held-out loss, cosine-decayed LR."""
+    if suite == "placing":
+        return PandaConfig()
+    if suite == "v1":
+        return PandaConfig(
+            suite="v1",
+            tasks=_V1_TASKS,
+            low_tasks=("push_puck", "press_button", "open_drawer", "close_drawer"),
+            demos_low=10,
+            disjoint_low=False,
+            seeds=(0, 1, 2),
+            episodes=20,
+            curve_points=(),
+            val_demos=0,
+            lr_schedule="cosine",
+        )
+    raise InvalidArgumentError(f"unknown suite {suite!r}; expected one of {', '.join(SUITES)}")
 
 
 def build_mixture(
@@ -319,7 +405,7 @@ def _run_job(spec: Dict[str, Any]) -> Dict[str, Any]:
     import torch
 
     from tempsample_rs.mixtures import task_sizes
-    from tempsample_rs.policy import PolicyConfig, evaluate_policy, train_policy
+    from tempsample_rs.policy import ChunkedPolicy, PolicyConfig, evaluate_policy, train_policy
     from tempsample_rs.store import Store
 
     torch.set_num_threads(1)
@@ -339,19 +425,54 @@ def _run_job(spec: Dict[str, Any]) -> Dict[str, Any]:
         _report(("train", step - last[0], label, loss))
         last[0] = step
 
-    result = train_policy(
-        store,
-        mixture,
-        config,
-        seed=spec["seed"],
-        checkpoint=spec["checkpoint"],
-        resume=True,  # an interrupted run continues from its last checkpoint
-        checkpoint_every=max(500, config.steps // 4),
-        progress=False,
-        log_every=50,
-        on_log=on_log,
-        extra={"sampler": spec["sampler"]},
-    )
+    # Training runs in segments (stop_at + resume continue exactly as one uninterrupted run), so
+    # the held-out losses and the curve evaluations see the model at their step; what a segment
+    # measured is kept in the partial file, so an interrupted run resumes without redoing it.
+    partial: Dict[str, Any] = {"val": {}, "curve": {}, "train_seconds": 0.0}
+    if os.path.exists(spec["partial"]):
+        with open(spec["partial"]) as f:
+            partial = json.load(f)
+    heldout = None
+    if spec["val_store"]:
+        from tempsample_rs.experiments.panda_heldout import HeldOutSet
+        from tempsample_rs.policy import normalization_stats
+
+        heldout = HeldOutSet(
+            Store.open(spec["val_store"]), spec["tasks"], config, normalization_stats(store)
+        )
+    every = spec["val_every"] if heldout else config.steps
+    points = sorted({*range(every, config.steps, every), *spec["curve_steps"], config.steps})
+    result = None
+    for end in points:
+        result = train_policy(
+            store,
+            mixture,
+            config,
+            seed=spec["seed"],
+            checkpoint=spec["checkpoint"],
+            resume=True,  # continues from the last segment (or an interrupted run)
+            stop_at=end,
+            progress=False,
+            log_every=50,
+            on_log=on_log,
+            extra={"sampler": spec["sampler"]},
+        )
+        if result.step != end:
+            continue  # the checkpoint is past this point (interrupted after it): not measurable
+        partial["train_seconds"] += result.seconds
+        if heldout is not None and (end % every == 0 or end == config.steps):
+            partial["val"].setdefault(str(end), heldout.losses(result.model, store.task_names))
+        if end in spec["curve_steps"] and str(end) not in partial["curve"]:
+            policy = ChunkedPolicy(result.model, store.task_names, execute=config.execute)
+            partial["curve"][str(end)] = evaluate_policy(
+                policy,
+                spec["tasks"],
+                spec["curve_episodes"],
+                spec["eval_seed"],
+                progress=lambda task, rate: _report(("eval", spec["curve_episodes"], label, task)),
+            )
+        _write_json(spec["partial"], partial)
+    assert result is not None
     t0 = time.perf_counter()
     per_task = evaluate_policy(
         spec["checkpoint"],
@@ -365,20 +486,39 @@ def _run_job(spec: Dict[str, Any]) -> Dict[str, Any]:
         "sampler": spec["sampler"],
         "seed": spec["seed"],
         "key": spec["key"],
+        "store": os.path.basename(spec["store"]),
         "per_task": per_task,
-        "train_seconds": result.seconds,
+        "train_seconds": partial["train_seconds"],
         "eval_seconds": time.perf_counter() - t0,
         "final_loss": result.losses[-1] if result.losses else None,
         "losses": result.losses,
         "mixture": mixture.describe(),
+        "curve": {
+            "steps": [int(k) for k in sorted(partial["curve"], key=int)],
+            "per_task": [partial["curve"][k] for k in sorted(partial["curve"], key=int)],
+        },
+        "val_loss": {
+            "steps": [int(k) for k in sorted(partial["val"], key=int)],
+            "tasks": {
+                t: [partial["val"][k][t] for k in sorted(partial["val"], key=int)]
+                for t in spec["tasks"]
+            },
+            "frames": heldout.frames if heldout is not None else {},
+        },
     }
     if remix_info:
         record["remix"] = remix_info
-    tmp = spec["record"] + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(record, f)
-    os.replace(tmp, spec["record"])
+    _write_json(spec["record"], record)
+    if os.path.exists(spec["partial"]):
+        os.remove(spec["partial"])
     return record
+
+
+def _write_json(path: str, doc: Any) -> None:
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(doc, f)
+    os.replace(tmp, path)
 
 
 def _remix_stage(
@@ -554,6 +694,31 @@ def ensure_store(files: Sequence[str], stores_dir: os.PathLike | str, progress: 
     return str(path)
 
 
+def seed_demo_files(files: Sequence[str], config: PandaConfig, seed: int) -> List[str]:
+    """The training demos of one seed: every high-resource demo, and the seed's own slice of
+    each low-resource task's pool (``disjoint_low``) or its first ``demos_low`` demos."""
+    by_task: Dict[str, List[str]] = {}
+    for f in sorted(files):
+        m = _DEMO_NAME.match(os.path.basename(f))
+        if m:
+            by_task.setdefault(m.group("task"), []).append(f)
+    out: List[str] = []
+    for task in config.tasks:
+        have = by_task.get(task, [])
+        if task not in config.low_tasks:
+            out += have[: config.demos_high]
+            continue
+        first = seed * config.demos_low if config.disjoint_low else 0
+        part = have[first : first + config.demos_low]
+        if len(part) < config.demos_low:
+            raise InvalidArgumentError(
+                f"seed {seed} needs {task} demos {first}..{first + config.demos_low - 1} of the "
+                f"pool, which has {len(have)}"
+            )
+        out += part
+    return sorted(out)
+
+
 # -- the experiment -------------------------------------------------------------------------------
 
 
@@ -595,27 +760,56 @@ def run_panda_experiment(
             cache / "demos", counts, config.demo_seed, pool, progress, record=not report_only
         )
         recorded = len(files) - have
-        store_path = ensure_store(files, cache / "stores", progress)
-        store = Store.open(store_path)
-        data = {}
-        for t, name in enumerate(store.task_names):
-            mask = store.episode_tasks == t
-            data[name] = {
-                "demos": int(mask.sum()),
-                "frames": int(store.episode_lengths[mask].sum()),
-            }
+        val_store_path = None
+        if config.val_demos:
+            val_counts = {t: config.val_demos for t in config.tasks}
+            have_val = sum(
+                min(n, len(_existing_demos(cache / "demos-val", t, config.val_seed)))
+                for t, n in val_counts.items()
+            )
+            val_files = ensure_demos(
+                cache / "demos-val",
+                val_counts,
+                config.val_seed,
+                pool,
+                progress,
+                record=not report_only,
+            )
+            recorded += len(val_files) - have_val
+            val_store_path = ensure_store(val_files, cache / "stores", progress)
+        stores = {}
+        data: Dict[int, Dict[str, Dict[str, int]]] = {}
+        all_seeds = sorted({d for s in config.samplers for d in config.seeds_for(s)})
+        for seed in all_seeds if config.disjoint_low else all_seeds[:1]:
+            path = ensure_store(seed_demo_files(files, config, seed), cache / "stores", progress)
+            store = Store.open(path)
+            stores[seed] = path
+            data[seed] = {}
+            for t, name in enumerate(store.task_names):
+                mask = store.episode_tasks == t
+                data[seed][name] = {
+                    "demos": int(mask.sum()),
+                    "frames": int(store.episode_lengths[mask].sum()),
+                }
+        if not config.disjoint_low:
+            stores = {d: stores[all_seeds[0]] for d in all_seeds}
+            data = {d: data[all_seeds[0]] for d in all_seeds}
         log(
-            f"store {store_path}: {store.num_episodes} episodes, {store.num_frames} frames "
+            f"{len(set(stores.values()))} training store(s), {store.num_frames} frames in the last "
             f"({time.perf_counter() - t0:.0f} s)"
         )
         policy = dataclasses.asdict(config.policy_config())
         remix = dataclasses.asdict(config.remix_settings())
+        curve_steps = sorted({max(1, int(round(p * config.steps))) for p in config.curve_points})
+        # The curve points use the first of the final evaluation's initial states.
+        curve_episodes = min(config.curve_episodes, config.episodes)
         run_dir = cache / "runs"
         run_dir.mkdir(parents=True, exist_ok=True)
         records: List[Dict[str, Any]] = []
         jobs = []
         for sampler in config.samplers:
-            for seed in config.seeds:
+            for seed in config.seeds_for(sampler):
+                store_path = stores[seed]
                 keyed = {
                     "store": os.path.basename(store_path),
                     "sampler": sampler,
@@ -629,6 +823,13 @@ def run_panda_experiment(
                     # A new sample stream gives other runs: never reuse one across it.
                     "sampler_format": SAMPLER_FORMAT,
                 }
+                if curve_steps:
+                    keyed["curve"] = {"steps": curve_steps, "episodes": curve_episodes}
+                if val_store_path:
+                    keyed["val"] = {
+                        "store": os.path.basename(val_store_path),
+                        "every": config.val_every,
+                    }
                 if sampler == "remix":
                     keyed["remix"] = {"settings": remix, "version": _REMIX_VERSION}
                 key = _digest(keyed)
@@ -642,9 +843,14 @@ def run_panda_experiment(
                     "tasks": list(config.tasks),
                     "episodes": config.episodes,
                     "eval_seed": config.eval_seed,
+                    "curve_steps": curve_steps,
+                    "curve_episodes": curve_episodes,
+                    "val_store": val_store_path,
+                    "val_every": config.val_every,
                     "key": key,
                     "checkpoint": str(stem) + ".pt",
                     "record": str(stem) + ".json",
+                    "partial": str(stem) + ".partial.json",
                     "remix": remix,
                     "remix_weights": str(run_dir / "remix_weights" / f"seed{seed}_{key}.json"),
                 }
@@ -661,7 +867,11 @@ def run_panda_experiment(
             log(f"reusing {cached} finished run(s) from {run_dir}")
         if jobs:
             n_train = len(jobs) * config.steps
-            n_eval = len(jobs) * len(config.tasks) * config.episodes
+            n_eval = (
+                len(jobs)
+                * len(config.tasks)
+                * (config.episodes + len(curve_steps) * curve_episodes)
+            )
             tbar = tqdm(total=n_train, desc="training", unit="step", disable=not progress)
             ebar = tqdm(total=n_eval, desc="evaluating", unit="ep", disable=not progress)
 
@@ -690,7 +900,8 @@ def run_panda_experiment(
     finally:
         pool.close()
     order = {
-        (s, d): i for i, (s, d) in enumerate((s, d) for s in config.samplers for d in config.seeds)
+        (s, d): i
+        for i, (s, d) in enumerate((s, d) for s in config.samplers for d in config.seeds_for(s))
     }
     records.sort(key=lambda r: order[(r["sampler"], r["seed"])])
     # The wall time of the invocation that trained runs is kept beside them, so a page rewritten
@@ -702,8 +913,11 @@ def run_panda_experiment(
     first = json.loads(wall_file.read_text()) if wall_file.exists() else None
     return {
         "config": dataclasses.asdict(config),
-        "store": store_path,
-        "data": data,
+        "store": stores[all_seeds[0]],
+        "stores": {str(k): v for k, v in stores.items()},
+        "val_store": val_store_path,
+        "data": data[all_seeds[0]],
+        "data_per_seed": {str(k): v for k, v in data.items()},
         "runs": records,
         "cached": cached,
         "seconds": time.perf_counter() - t0,
@@ -723,12 +937,11 @@ def summarize(results: Mapping[str, Any]) -> Dict[str, Dict[str, Any]]:
     the mean of its tasks' rates (equal weight per task), its interval the Wilson interval of
     the pooled counts (every task has the same number of episodes).
     """
-    from tempsample_rs.sim.tasks import get_task
-
     tasks = list(results["config"]["tasks"])
+    low_tasks = set(results["config"]["low_tasks"])
     groups = {
-        "high": [t for t in tasks if get_task(t).high_resource],
-        "low": [t for t in tasks if not get_task(t).high_resource],
+        "high": [t for t in tasks if t not in low_tasks],
+        "low": [t for t in tasks if t in low_tasks],
         "all": tasks,
     }
     out: Dict[str, Dict[str, Any]] = {}
@@ -852,8 +1065,6 @@ def write_results(
     note: Optional[str] = None,
 ) -> str:
     """Write ``<out_dir>/<name>.md`` and ``<out_dir>/<name>.png``; returns the page path."""
-    from tempsample_rs.sim.tasks import get_task
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     png = out / f"{name}.png"
@@ -890,7 +1101,7 @@ def write_results(
     ]
     for t in cfg["tasks"]:
         d = results["data"].get(t, {"demos": 0, "frames": 0})
-        group = "high" if get_task(t).high_resource else "low"
+        group = "low" if t in cfg["low_tasks"] else "high"
         lines.append(
             f"| {t} | {group} | {d['demos']} | {d['frames']} | "
             f"{100 * d['frames'] / total_frames:.1f}% |"
@@ -902,7 +1113,9 @@ def write_results(
         f"{cfg['obs_horizon']} observations (38-D state"
         + (", plus object-minus-gripper / goal-minus-object differences" if cfg["relative"] else "")
         + f", normalised) + task one-hot -> {cfg['chunk']} actions; L1 "
-        f"loss masked by `action_is_pad`; AdamW lr {cfg['lr']:g} (warm-up, cosine to 10%); "
+        f"loss masked by `action_is_pad`; AdamW lr {cfg['lr']:g} ("
+        + ("warm-up, cosine to 10%" if cfg["lr_schedule"] == "cosine" else "constant after warm-up")
+        + f"); "
         f"{cfg['steps']} steps x batch {cfg['batch_size']} = {budget} samples for every sampler; "
         f"executes {cfg['execute']} actions per chunk, then re-plans. Seeds "
         f"{', '.join(map(str, cfg['seeds']))}; {cfg['episodes']} evaluation episodes per task "
@@ -911,7 +1124,7 @@ def write_results(
         "Samplers (expected share of all training samples that go to the low-resource tasks):",
         "",
     ]
-    low = [t for t in cfg["tasks"] if not get_task(t).high_resource]
+    low = list(cfg["low_tasks"])
     for s in cfg["samplers"]:
         share = _low_share(results, s) if low else None
         desc = SAMPLERS[s] + (f", N = {cfg['unimax_epochs']:g}" if s == "unimax" else "")
@@ -946,8 +1159,8 @@ def write_results(
     ]
     for r in results["runs"]:
         rates = {t: r["per_task"][t]["rate"] for t in cfg["tasks"]}
-        hi = [rates[t] for t in cfg["tasks"] if get_task(t).high_resource]
-        lo = [rates[t] for t in cfg["tasks"] if not get_task(t).high_resource]
+        hi = [rates[t] for t in cfg["tasks"] if t not in cfg["low_tasks"]]
+        lo = [rates[t] for t in cfg["tasks"] if t in cfg["low_tasks"]]
 
         def m(v: List[float]) -> str:
             return f"{100 * np.mean(v):.0f}" if v else "-"
@@ -965,14 +1178,12 @@ def write_results(
 
 def _remix_section(results: Mapping[str, Any]) -> List[str]:
     """The learned ReMix weights per seed (and the base mixture they started from)."""
-    from tempsample_rs.sim.tasks import get_task
-
     cfg = results["config"]
     runs = [r for r in results["runs"] if r["sampler"] == "remix" and "remix" in r]
     if not runs:
         return []
     tasks = list(cfg["tasks"])
-    low = [t for t in tasks if not get_task(t).high_resource]
+    low = list(cfg["low_tasks"])
 
     def row(label: str, w: Mapping[str, float], tail: str) -> str:
         cells = " | ".join(f"{100 * w[t]:.1f}" for t in tasks)
@@ -1036,8 +1247,6 @@ def _first_wall(results: Mapping[str, Any]) -> str:
 
 
 def _low_share(results: Mapping[str, Any], sampler: str) -> float:
-    from tempsample_rs._core import TaskMixture  # noqa: F401
-    from tempsample_rs.sim.tasks import get_task
     from tempsample_rs.store import Store
 
     cfg = results["config"]
@@ -1048,9 +1257,7 @@ def _low_share(results: Mapping[str, Any], sampler: str) -> float:
         return float(
             np.mean(
                 [
-                    sum(
-                        w for t, w in r["remix"]["weights"].items() if not get_task(t).high_resource
-                    )
+                    sum(w for t, w in r["remix"]["weights"].items() if t in cfg["low_tasks"])
                     for r in runs
                 ]
             )
@@ -1062,7 +1269,7 @@ def _low_share(results: Mapping[str, Any], sampler: str) -> float:
     mix = build_mixture(sampler, sizes, cfg["steps"] * cfg["batch_size"], cfg["unimax_epochs"])
     grid = (np.arange(1000) + 0.5) / 1000
     probs = np.mean([mix.probabilities(float(t)) for t in grid], axis=0)
-    low = [i for i, n in enumerate(store.task_names) if not get_task(n).high_resource]
+    low = [i for i, n in enumerate(store.task_names) if n in cfg["low_tasks"]]
     return float(probs[low].sum())
 
 
@@ -1136,144 +1343,102 @@ def _observations(summary: Mapping[str, Any]) -> List[str]:
 # -- CLI ------------------------------------------------------------------------------------------
 
 
-def add_config_args(p: argparse.ArgumentParser, defaults: PandaConfig) -> None:
-    """Flags of :class:`PandaConfig` (shared with ``tempsample demo``)."""
-    g = p.add_argument_group("setup")
-    g.add_argument("--tasks", default=",".join(defaults.tasks), help="comma-separated sim tasks")
-    g.add_argument(
-        "--demos-high",
-        type=int,
-        default=defaults.demos_high,
-        help=f"demos per pick-and-place task (default {defaults.demos_high})",
-    )
-    g.add_argument(
-        "--demos-low",
-        type=int,
-        default=defaults.demos_low,
-        help=f"demos per other task (default {defaults.demos_low})",
-    )
-    g.add_argument(
-        "--samplers",
-        default=",".join(defaults.samplers),
-        help=f"comma-separated, from {', '.join(SAMPLERS)}",
-    )
-    g.add_argument(
-        "--seeds", default=",".join(map(str, defaults.seeds)), help="comma-separated training seeds"
-    )
-    g.add_argument(
-        "--episodes",
-        type=int,
-        default=defaults.episodes,
-        help=f"evaluation episodes per task per seed (default {defaults.episodes})",
-    )
-    g.add_argument(
-        "--steps",
-        type=int,
-        default=defaults.steps,
-        help=f"training steps per run (default {defaults.steps})",
-    )
-    g.add_argument(
-        "--obs-horizon",
-        type=int,
-        default=defaults.obs_horizon,
-        help="observations fed to the policy",
-    )
-    g.add_argument("--batch-size", type=int, default=defaults.batch_size)
-    g.add_argument("--hidden", type=int, default=defaults.hidden)
-    g.add_argument("--layers", type=int, default=defaults.layers)
-    g.add_argument("--chunk", type=int, default=defaults.chunk, help="actions predicted")
-    g.add_argument(
-        "--execute", type=int, default=defaults.execute, help="actions executed before re-planning"
-    )
-    g.add_argument("--lr", type=float, default=defaults.lr)
-    g.add_argument("--obs-noise", type=float, default=defaults.obs_noise)
-    g.add_argument(
-        "--no-relative",
-        dest="relative",
-        action="store_false",
-        help="no object-minus-gripper difference inputs",
-    )
-    g.add_argument("--unimax-epochs", type=float, default=defaults.unimax_epochs)
-    _add_remix_args(g, defaults)
-    g.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
-    g.add_argument("--quiet", action="store_true", help="no progress bars")  # fmt: skip
+def _names(text: str) -> Tuple[str, ...]:
+    return tuple(t.strip() for t in text.split(",") if t.strip())
 
 
-def _add_remix_args(g: Any, defaults: PandaConfig) -> None:
-    g.add_argument(
-        "--remix-steps",
-        type=int,
-        default=defaults.remix_steps,
-        help="ReMix: steps of the reference and of the DRO proxy run (default "
-        f"{defaults.remix_steps}; 0: --steps)",
-    )
-    g.add_argument(
-        "--remix-bins",
-        type=int,
-        default=defaults.remix_bins,
-        help=f"ReMix proxies: bins per action dimension (default {defaults.remix_bins})",
-    )
-    g.add_argument(
-        "--remix-eta",
-        type=float,
-        default=defaults.remix_eta,
-        help=f"ReMix weight step size (default {defaults.remix_eta:g})",
-    )
-    g.add_argument(
-        "--remix-smoothing",
-        type=float,
-        default=defaults.remix_smoothing,
-        help=f"ReMix smoothing toward the base mixture (default {defaults.remix_smoothing:g})",
-    )
-    g.add_argument(
-        "--remix-val-fraction",
-        type=float,
-        default=defaults.remix_val_fraction,
-        help="ReMix: share of each task's episodes held out for the reference checkpoint "
-        f"(default {defaults.remix_val_fraction:g})",
-    )
-    g.add_argument(
-        "--remix-eval-every",
-        type=int,
-        default=defaults.remix_eval_every,
-        help=f"ReMix: steps between validation losses (default {defaults.remix_eval_every})",
-    )
-
-
-def config_from_args(args: argparse.Namespace) -> PandaConfig:
-    def ints(text: str) -> Tuple[int, ...]:
+def _ints(flag: str) -> Callable[[str], Tuple[int, ...]]:
+    def parse(text: str) -> Tuple[int, ...]:
         try:
             return tuple(int(x) for x in text.split(",") if x.strip())
         except ValueError:
-            raise InvalidArgumentError(
-                f"--seeds takes comma-separated integers, got {text!r}"
+            raise argparse.ArgumentTypeError(
+                f"{flag} takes comma-separated integers, got {text!r}"
             ) from None
 
-    return PandaConfig(
-        tasks=tuple(t.strip() for t in args.tasks.split(",") if t.strip()),
-        demos_high=args.demos_high,
-        demos_low=args.demos_low,
-        samplers=tuple(s.strip() for s in args.samplers.split(",") if s.strip()),
-        seeds=ints(args.seeds),
-        episodes=args.episodes,
-        steps=args.steps,
-        obs_horizon=args.obs_horizon,
-        batch_size=args.batch_size,
-        hidden=args.hidden,
-        layers=args.layers,
-        chunk=args.chunk,
-        execute=args.execute,
-        lr=args.lr,
-        obs_noise=args.obs_noise,
-        relative=args.relative,
-        unimax_epochs=args.unimax_epochs,
-        remix_steps=args.remix_steps,
-        remix_bins=args.remix_bins,
-        remix_eta=args.remix_eta,
-        remix_smoothing=args.remix_smoothing,
-        remix_val_fraction=args.remix_val_fraction,
-        remix_eval_every=args.remix_eval_every,
-    ).validate()
+    return parse
+
+
+def _floats(text: str) -> Tuple[float, ...]:
+    try:
+        return tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated numbers, got {text!r}"
+        ) from None
+
+
+#: PandaConfig field -> (flag type, help). Every flag defaults to None: unset flags take the
+#: suite's value (``--suite``), so one parser serves every suite and ``tempsample demo``.
+_FLAGS: Dict[str, Tuple[Callable[[str], Any], str]] = {
+    "tasks": (_names, "comma-separated sim tasks"),
+    "low_tasks": (_names, "the low-resource group among --tasks"),
+    "demos_high": (int, "training demos per high-resource task"),
+    "demos_low": (int, "training demos per low-resource task (per seed when disjoint)"),
+    "samplers": (_names, f"comma-separated, from {', '.join(SAMPLERS)}"),
+    "seeds": (_ints("--seeds"), "training seeds of random / tau5 / cosine_warm (paired)"),
+    "other_seeds": (_ints("--other-seeds"), "training seeds of the other samplers"),
+    "episodes": (int, "final evaluation episodes per task per seed"),
+    "curve_points": (_floats, "fractions of training evaluated as curve points ('' none)"),
+    "curve_episodes": (int, "evaluation episodes per task at each curve point"),
+    "val_demos": (int, "held-out demos per task for the BC-loss curves (0: none)"),
+    "val_every": (int, "steps between held-out losses"),
+    "steps": (int, "training steps per run"),
+    "obs_horizon": (int, "observations fed to the policy"),
+    "batch_size": (int, "samples per step"),
+    "hidden": (int, "MLP width"),
+    "layers": (int, "MLP hidden layers"),
+    "chunk": (int, "actions predicted"),
+    "execute": (int, "actions executed before re-planning"),
+    "lr": (float, "learning rate"),
+    "lr_schedule": (str, "constant (after warm-up) or cosine"),
+    "obs_noise": (float, "std of noise on normalised observations"),
+    "unimax_epochs": (float, "UniMax: at most this many epochs per task"),
+    "remix_steps": (int, "ReMix: steps of the reference and of the DRO proxy run (0: --steps)"),
+    "remix_bins": (int, "ReMix proxies: bins per action dimension"),
+    "remix_eta": (float, "ReMix weight step size"),
+    "remix_smoothing": (float, "ReMix smoothing toward the base mixture"),
+    "remix_val_fraction": (float, "ReMix: share of each task's episodes held out"),
+    "remix_eval_every": (int, "ReMix: steps between validation losses"),
+}
+
+
+def _show(value: Any) -> str:
+    if isinstance(value, tuple):
+        return ",".join(f"{v:g}" if isinstance(v, float) else str(v) for v in value)
+    if isinstance(value, float):
+        return f"{value:g}"
+    return str(value)
+
+
+def add_config_args(p: argparse.ArgumentParser, defaults: PandaConfig) -> None:
+    """Flags of :class:`PandaConfig` (shared with ``tempsample demo``); help shows ``defaults``."""
+    g = p.add_argument_group("setup (unset flags: the suite's value)")
+    for name, (kind, text) in _FLAGS.items():
+        value = getattr(defaults, name)
+        shown = "same as --seeds" if value is None else _show(value) or "none"
+        g.add_argument(
+            "--" + name.replace("_", "-"), type=kind, default=None, help=f"{text} ({shown})"
+        )
+    g.add_argument(
+        "--no-relative",
+        dest="relative",
+        action="store_const",
+        const=False,
+        default=None,
+        help="no object-minus-gripper difference inputs",
+    )
+    g.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    g.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def config_from_args(args: argparse.Namespace, base: Optional[PandaConfig] = None) -> PandaConfig:
+    """``base`` (default: the ``--suite``'s defaults) with every flag that was given."""
+    base = base or suite_config(getattr(args, "suite", "placing"))
+    given = {n: getattr(args, n) for n in (*_FLAGS, "relative") if getattr(args, n) is not None}
+    if "tasks" in given and "low_tasks" not in given:
+        given["low_tasks"] = tuple(t for t in base.low_tasks if t in given["tasks"])
+    return dataclasses.replace(base, **given).validate()
 
 
 def command_line(
@@ -1281,38 +1446,15 @@ def command_line(
 ) -> str:
     """The command that reproduces ``config``: every flag that differs from the defaults."""
     flags: List[str] = []
-    names = {
-        "demos_high",
-        "demos_low",
-        "episodes",
-        "steps",
-        "obs_horizon",
-        "batch_size",
-        "hidden",
-        "layers",
-        "chunk",
-        "execute",
-        "lr",
-        "obs_noise",
-        "unimax_epochs",
-        "remix_steps",
-        "remix_bins",
-        "remix_eta",
-        "remix_smoothing",
-        "remix_val_fraction",
-        "remix_eval_every",
-    }
-    for f in dataclasses.fields(PandaConfig):
-        value, default = getattr(config, f.name), getattr(defaults, f.name)
-        if value == default:
-            continue
-        flag = "--" + f.name.replace("_", "-")
-        if isinstance(value, bool):
-            flags.append(f"--no-{f.name}" if not value else f"--{f.name}")
-        elif isinstance(value, tuple):
-            flags.append(f"{flag} {','.join(map(str, value))}")
-        elif f.name in names:
-            flags.append(f"{flag} {value:g}" if isinstance(value, float) else f"{flag} {value}")
+    if config.suite != defaults.suite:
+        flags.append(f"--suite {config.suite}")
+        defaults = suite_config(config.suite)
+    for name in _FLAGS:
+        value, default = getattr(config, name), getattr(defaults, name)
+        if value != default and value is not None:
+            flags.append(f"--{name.replace('_', '-')} {shlex.quote(_show(value))}")
+    if not config.relative and defaults.relative:
+        flags.append("--no-relative")
     return " ".join([prog, *flags, *map(shlex.quote, extra)]).strip()
 
 
@@ -1322,40 +1464,193 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "panda",
         help="imbalanced multi-task BC on the MuJoCo Panda: samplers compared",
         description="Record imbalanced MCAP demos (cached), ingest, train one BC policy per "
-        "(sampler, seed) with the same budget, evaluate in the sim, write <out>/panda.md + PNG.",
+        "(sampler, seed) with the same budget, evaluate in the sim, write <out>/<page>.md + PNGs.",
+    )
+    p.add_argument(
+        "--suite",
+        choices=SUITES,
+        default="placing",
+        help="placing (default): two high-resource placing tasks at 200 demos against two "
+        "low-resource placing tasks; v1: the earlier seven-task suite",
     )
     add_config_args(p, PandaConfig())
-    p.add_argument("--out", default="docs/results", help="folder of panda.md and panda.png")
-    p.add_argument("--page-name", default="panda", help="page file name (default panda: .md/.png)")
+    p.add_argument("--out", default="docs/results", help="folder of the page and its PNGs")
+    p.add_argument("--page-name", default=None, help="page file name (default panda / panda-v1)")
     p.add_argument(
         "--report-only",
         action="store_true",
         help="rewrite the page from finished runs in --cache-dir; never record or train",
+    )
+    p.add_argument(
+        "--calibrate",
+        action="store_true",
+        help="search --calibrate-steps x --calibrate-demos (in that order) with one seed each of "
+        "random and tau5 until the gate holds (a low-resource task with random <= 40%% and tau5 "
+        ">= 60%%); records the result in the cache for the page",
+    )
+    p.add_argument("--calibrate-demos", type=_ints("--calibrate-demos"), default=(15, 25, 35, 50))
+    p.add_argument("--calibrate-steps", type=_ints("--calibrate-steps"), default=(4000, 8000))
+    p.add_argument(
+        "--imbalance",
+        type=_ints("--imbalance"),
+        default=None,
+        help="imbalance ablation: run the setup at each of these high-resource demo counts "
+        "(e.g. 200,100,50) and write the imbalance page (default name panda-imbalance)",
     )
     p.add_argument("--cache-dir", default="runs/panda", help="demos, stores, finished runs")
     p.set_defaults(func=_run_cli)
 
 
 def _run_cli(args: argparse.Namespace) -> int:
+    from tempsample_rs.experiments import panda_report
+
     t0 = time.perf_counter()
     config = config_from_args(args)
-    results = run_panda_experiment(
-        config,
-        args.cache_dir,
-        workers=args.workers,
-        progress=not args.quiet,
-        report_only=args.report_only,
+    default_page = (
+        "panda-imbalance"
+        if args.imbalance
+        else "panda-calibration"
+        if args.calibrate
+        else "panda"
+        if config.suite == "placing"
+        else f"panda-{config.suite}"
     )
+    name = args.page_name or default_page
     extra = [] if args.out == "docs/results" else ["--out", args.out]
     if args.cache_dir != "runs/panda":
         extra += ["--cache-dir", args.cache_dir]
-    if args.page_name != "panda":
+    if args.page_name and args.page_name != default_page:
         extra += ["--page-name", args.page_name]
+    run = {"workers": args.workers, "progress": not args.quiet, "report_only": args.report_only}
+    if args.calibrate:
+        cal = run_calibration(
+            config, args.cache_dir, args.calibrate_demos, args.calibrate_steps, **run
+        )
+        extra += ["--calibrate"]
+        if tuple(args.calibrate_demos) != (15, 25, 35, 50):
+            extra += ["--calibrate-demos", _show(tuple(args.calibrate_demos))]
+        if tuple(args.calibrate_steps) != (4000, 8000):
+            extra += ["--calibrate-steps", _show(tuple(args.calibrate_steps))]
+        command = command_line("tempsample experiment panda", config, PandaConfig(), extra)
+        page = panda_report.write_calibration_page(
+            cal, args.out, command, time.perf_counter() - t0, name=name
+        )
+        print(panda_report.calibration_table(cal))
+        print(f"wrote {page} in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+        return 0
+    if args.imbalance:
+        by_count = {}
+        for n in args.imbalance:
+            by_count[n] = run_panda_experiment(
+                dataclasses.replace(config, demos_high=n), args.cache_dir, **run
+            )
+        extra += ["--imbalance", _show(tuple(args.imbalance))]
+        command = command_line("tempsample experiment panda", config, PandaConfig(), extra)
+        page = panda_report.write_imbalance_page(
+            by_count, args.out, command, time.perf_counter() - t0, name=name
+        )
+        print(f"wrote {page} in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+        return 0
+    results = run_panda_experiment(config, args.cache_dir, **run)
     command = command_line("tempsample experiment panda", config, PandaConfig(), extra)
-    page = write_results(results, args.out, command, time.perf_counter() - t0, name=args.page_name)
+    if config.suite == "v1":
+        page = write_results(results, args.out, command, time.perf_counter() - t0, name=name)
+    else:
+        page = panda_report.write_page(
+            results,
+            args.out,
+            command,
+            time.perf_counter() - t0,
+            name=name,
+            calibration=load_calibration(args.cache_dir, config),
+        )
     print(format_table(results, markdown=False))
     print(f"wrote {page} in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
     return 0
+
+
+# -- calibration ----------------------------------------------------------------------------------
+
+#: The gate: on at least one low-resource task, random <= RANDOM_MAX and tau5 >= TAU5_MIN.
+GATE_RANDOM_MAX, GATE_TAU5_MIN = 0.40, 0.60
+
+
+def gate_check(results: Mapping[str, Any], seed: Optional[int] = None) -> Dict[str, Any]:
+    """The calibration gate on one seed (default: the first) of ``random`` and ``tau5``:
+    ``{"seed", "tasks": {task: {"random", "tau5", "passes"}}, "passed"}`` (``passed`` is None
+    when either sampler has no run of that seed)."""
+    cfg = results["config"]
+    seed = cfg["seeds"][0] if seed is None else seed
+    runs = {r["sampler"]: r for r in results["runs"] if r["seed"] == seed}
+    out: Dict[str, Any] = {"seed": seed, "tasks": {}, "passed": None}
+    if "random" not in runs or "tau5" not in runs:
+        return out
+    for t in cfg["low_tasks"]:
+        r, f = runs["random"]["per_task"][t]["rate"], runs["tau5"]["per_task"][t]["rate"]
+        out["tasks"][t] = {
+            "random": r,
+            "tau5": f,
+            "passes": r <= GATE_RANDOM_MAX and f >= GATE_TAU5_MIN,
+        }
+    out["passed"] = any(v["passes"] for v in out["tasks"].values())
+    return out
+
+
+def _calibration_file(cache_dir: os.PathLike | str, config: PandaConfig) -> Path:
+    # Keyed by everything but the searched settings and the sampler / seed lists.
+    keyed = dataclasses.asdict(
+        dataclasses.replace(config, demos_low=0, steps=0, samplers=(), seeds=(0,), other_seeds=None)
+    )
+    return Path(cache_dir) / f"calibration_{_digest(keyed)}.json"
+
+
+def run_calibration(
+    config: PandaConfig,
+    cache_dir: os.PathLike | str,
+    demos: Sequence[int],
+    steps: Sequence[int],
+    **run: Any,
+) -> Dict[str, Any]:
+    """Try (steps, low-resource demos) in order, one seed (the first of ``config.seeds``) of
+    random and tau5 each, until :func:`gate_check` passes; the runs are ordinary cached runs
+    (the main comparison reuses the chosen setting's). Writes and returns the record."""
+    t0 = time.perf_counter()
+    tried: List[Dict[str, Any]] = []
+    chosen = None
+    for n_steps in steps:
+        for n in demos:
+            c = dataclasses.replace(
+                config,
+                demos_low=n,
+                steps=n_steps,
+                samplers=("random", "tau5"),
+                seeds=config.seeds[:1],
+                other_seeds=None,
+            ).validate()
+            res = run_panda_experiment(c, cache_dir, **run)
+            gate = gate_check(res)
+            tried.append({"demos_low": n, "steps": n_steps, "gate": gate})
+            if gate["passed"]:
+                chosen = {"demos_low": n, "steps": n_steps}
+                break
+        if chosen:
+            break
+    record = {
+        "tried": tried,
+        "chosen": chosen,
+        "seed": config.seeds[0],
+        "thresholds": {"random_max": GATE_RANDOM_MAX, "tau5_min": GATE_TAU5_MIN},
+        "seconds": time.perf_counter() - t0,
+        "config": dataclasses.asdict(config),
+    }
+    _write_json(str(_calibration_file(cache_dir, config)), record)
+    return record
+
+
+def load_calibration(cache_dir: os.PathLike | str, config: PandaConfig) -> Optional[Dict[str, Any]]:
+    """The calibration record of ``config``'s setup in the cache, if one was run."""
+    path = _calibration_file(cache_dir, config)
+    return json.loads(path.read_text()) if path.exists() else None
 
 
 def add_remix_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -1378,9 +1673,12 @@ def add_remix_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--cache-dir", default="runs/panda", help="the Panda experiment's cache")
     p.add_argument("--seed", type=int, default=0, help="split, init and sample-stream seed")
     g = p.add_argument_group("setup")
-    g.add_argument("--tasks", default=",".join(d.tasks), help="comma-separated sim tasks")
+    g.add_argument(
+        "--suite", choices=SUITES, default="placing", help="task suite (default placing)"
+    )
+    g.add_argument("--tasks", default=None, help="comma-separated sim tasks (default: the suite's)")
     g.add_argument("--demos-high", type=int, default=d.demos_high)
-    g.add_argument("--demos-low", type=int, default=d.demos_low)
+    g.add_argument("--demos-low", type=int, default=None, help="default: the suite's")
     g.add_argument("--obs-horizon", type=int, default=d.obs_horizon)
     g.add_argument("--batch-size", type=int, default=d.batch_size)
     g.add_argument("--hidden", type=int, default=d.hidden)
@@ -1388,7 +1686,15 @@ def add_remix_parser(subparsers: argparse._SubParsersAction) -> None:
     g.add_argument("--chunk", type=int, default=d.chunk)
     g.add_argument("--lr", type=float, default=d.lr)
     g.add_argument("--no-relative", dest="relative", action="store_false")
-    _add_remix_args(g, d)
+    for name in _FLAGS:
+        if name.startswith("remix_"):
+            kind, text = _FLAGS[name]
+            g.add_argument(
+                "--" + name.replace("_", "-"),
+                type=kind,
+                default=getattr(d, name),
+                help=f"{text} (default {_show(getattr(d, name))})",
+            )
     g.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=_run_remix_cli)
 
@@ -1401,11 +1707,16 @@ def _run_remix_cli(args: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     torch.set_num_threads(1)
-    config = PandaConfig(
-        tasks=tuple(t.strip() for t in args.tasks.split(",") if t.strip()),
+    base = suite_config(args.suite)
+    tasks = base.tasks if args.tasks is None else _names(args.tasks)
+    config = dataclasses.replace(
+        base,
+        tasks=tasks,
+        low_tasks=tuple(t for t in base.low_tasks if t in tasks),
         demos_high=args.demos_high,
-        demos_low=args.demos_low,
+        demos_low=base.demos_low if args.demos_low is None else args.demos_low,
         samplers=("remix",),
+        seeds=(args.seed,),
         obs_horizon=args.obs_horizon,
         batch_size=args.batch_size,
         hidden=args.hidden,
@@ -1428,13 +1739,15 @@ def _run_remix_cli(args: argparse.Namespace) -> int:
         files = ensure_demos(
             cache / "demos", config.demo_counts(), config.demo_seed, progress=not args.quiet
         )
-        store_path = ensure_store(files, cache / "stores", progress=not args.quiet)
+        store_path = ensure_store(
+            seed_demo_files(files, config, args.seed), cache / "stores", progress=not args.quiet
+        )
     store = Store.open(store_path)
     log = None if args.quiet else (lambda msg: print(msg, file=sys.stderr, flush=True))
     doc = panda_remix.learn_remix_weights(
         store, config.policy_config(), config.remix_settings(), args.seed, args.out, log=log
     )
-    low = sum(t["weight"] for t in doc["tasks"] if not _is_high_resource(t["name"]))
+    low = sum(t["weight"] for t in doc["tasks"] if t["name"] in config.low_tasks)
     print(
         f"wrote {args.out}: "
         + ", ".join(f"{t['name']} {t['weight']:.4f}" for t in doc["tasks"])
@@ -1443,12 +1756,3 @@ def _run_remix_cli(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     return 0
-
-
-def _is_high_resource(task: str) -> bool:
-    from tempsample_rs.sim.tasks import get_task
-
-    try:
-        return get_task(task).high_resource
-    except InvalidArgumentError:
-        return True  # not a sim task: not counted as low-resource

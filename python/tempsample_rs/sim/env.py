@@ -55,6 +55,10 @@ _FINGER_OPEN = 0.04  # metres per finger
 # Initial-state distribution (metres / radians). See docs/sim.md for the layout drawing.
 _OBJ_LO = np.array([0.36, -0.12])
 _OBJ_HI = np.array([0.56, 0.10])
+# pick_place_side's marker region: in front of the cabinet's -y half, >= 8 cm from the object
+# region and >= 10 cm from the closed drawer's handle.
+_SIDE_LO = np.array([0.32, -0.34])
+_SIDE_HI = np.array([0.44, -0.20])
 _CUBE_HALF = 0.02
 _PUCK_HALF_HEIGHT = 0.015
 _PUCK_RADIUS = 0.03
@@ -231,7 +235,7 @@ class PandaEnv:
         m.body_pos[self._bin_body, :2] = init["bin_xy"]
         m.body_pos[self._button_body, :2] = init["button_xy"]
         m.body_pos[self._cabinet_body, :2] = init["cabinet_xy"]
-        marker_task = self.task.name in ("pick_place_goal", "push_puck")
+        marker_task = self.task.name in ("pick_place_goal", "push_puck", "pick_place_side")
         # The marker is visual only; tasks without one park it under the table top.
         m.body_pos[self._goal_body] = (*init["goal_xy"], 0.0) if marker_task else (0.4, 0.0, -0.05)
 
@@ -405,7 +409,7 @@ class PandaEnv:
         name, q = self.task.name, self.data.qpos
         cube = q[self._cube_q : self._cube_q + 3]
         puck = q[self._puck_q : self._puck_q + 3]
-        if name == "pick_place_goal":
+        if name in ("pick_place_goal", "pick_place_side"):
             g = self._goal_static
             ok = np.linalg.norm(cube[:2] - g[:2]) < _PLACE_TOL and cube[2] < _CUBE_HALF + 0.01
             return bool(ok and not self._cube_touches_gripper())
@@ -458,6 +462,9 @@ def _sample_initial_state(task: str, rng: np.random.Generator) -> Dict[str, Any]
         goal = _uniform(rng, _OBJ_LO, _OBJ_HI)
         if np.linalg.norm(cube - puck) < 0.10:
             continue
+        if task == "pick_place_side":
+            # The same draw, mapped into the side region (so the draw order stays shared).
+            goal = _SIDE_LO + (goal - _OBJ_LO) / (_OBJ_HI - _OBJ_LO) * (_SIDE_HI - _SIDE_LO)
         if task == "pick_place_goal":
             if np.linalg.norm(goal - cube) < 0.10 or np.linalg.norm(goal - puck) < 0.08:
                 continue
@@ -481,7 +488,7 @@ def _sample_initial_state(task: str, rng: np.random.Generator) -> Dict[str, Any]
 
 def _static_goal(task: str, init: Dict[str, Any]) -> np.ndarray:
     """goal_pos of tasks whose goal does not move during the episode."""
-    if task == "pick_place_goal":
+    if task in ("pick_place_goal", "pick_place_side"):
         return np.array([*init["goal_xy"], _CUBE_HALF])
     if task == "push_puck":
         return np.array([*init["goal_xy"], _PUCK_HALF_HEIGHT])

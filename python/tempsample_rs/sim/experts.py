@@ -79,7 +79,8 @@ class PickPlaceExpert(Expert):
     """Pick the cube and bring it to ``goal_pos``.
 
     Args:
-        mode: ``"place"`` (set it down at the goal, pick_place_goal and stack_on_puck) or ``"drop"``
+        mode: ``"place"`` (set it down at the goal: pick_place_goal, pick_place_side,
+            stack_on_puck) or ``"drop"``
             (release it above the goal, pick_place_bin).
     """
 
@@ -272,6 +273,7 @@ _FACTORIES: Dict[str, Callable[[], Expert]] = {
     "pick_place_goal": lambda: PickPlaceExpert("place"),
     "pick_place_bin": lambda: PickPlaceExpert("drop"),
     "stack_on_puck": lambda: PickPlaceExpert("place"),
+    "pick_place_side": lambda: PickPlaceExpert("place"),
     "push_puck": PushExpert,
     "press_button": ButtonExpert,
     "open_drawer": lambda: DrawerExpert(opening=True),

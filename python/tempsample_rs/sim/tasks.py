@@ -57,6 +57,16 @@ TASKS: Tuple[TaskSpec, ...] = (
     TaskSpec("press_button", "press the yellow button", 80, False, 4),
     TaskSpec("open_drawer", "open the drawer", 90, False, 5),
     TaskSpec("close_drawer", "close the drawer", 90, False, 6),
+    # Appended (indices are fixed): a placing variant whose marker lies outside the object
+    # region, beside the cabinet, so a policy has to learn where to carry the cube from this
+    # task's own demos (the low-resource placing task of ``tempsample experiment panda``).
+    TaskSpec(
+        "pick_place_side",
+        "pick up the red cube and place it on the green marker beside the cabinet",
+        200,
+        False,
+        7,
+    ),
 )
 
 #: Task names in task-index order.
