@@ -1488,8 +1488,18 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "random and tau5 until the gate holds (a low-resource task with random <= 40%% and tau5 "
         ">= 60%%); records the result in the cache for the page",
     )
-    p.add_argument("--calibrate-demos", type=_ints("--calibrate-demos"), default=(15, 25, 35, 50))
-    p.add_argument("--calibrate-steps", type=_ints("--calibrate-steps"), default=(4000, 8000))
+    p.add_argument(
+        "--calibrate-demos",
+        type=_ints("--calibrate-demos"),
+        default=CALIBRATE_DEMOS,
+        help="low-resource demo counts to try (default %(default)s)",
+    )
+    p.add_argument(
+        "--calibrate-steps",
+        type=_ints("--calibrate-steps"),
+        default=CALIBRATE_STEPS,
+        help="step budgets to try (default %(default)s)",
+    )
     p.add_argument(
         "--imbalance",
         type=_ints("--imbalance"),
@@ -1527,9 +1537,9 @@ def _run_cli(args: argparse.Namespace) -> int:
             config, args.cache_dir, args.calibrate_demos, args.calibrate_steps, **run
         )
         extra += ["--calibrate"]
-        if tuple(args.calibrate_demos) != (15, 25, 35, 50):
+        if tuple(args.calibrate_demos) != CALIBRATE_DEMOS:
             extra += ["--calibrate-demos", _show(tuple(args.calibrate_demos))]
-        if tuple(args.calibrate_steps) != (4000, 8000):
+        if tuple(args.calibrate_steps) != CALIBRATE_STEPS:
             extra += ["--calibrate-steps", _show(tuple(args.calibrate_steps))]
         command = command_line("tempsample experiment panda", config, PandaConfig(), extra)
         page = panda_report.write_calibration_page(
@@ -1571,6 +1581,9 @@ def _run_cli(args: argparse.Namespace) -> int:
 
 # -- calibration ----------------------------------------------------------------------------------
 
+#: The default calibration search: low-resource demo counts x step budgets.
+CALIBRATE_DEMOS: Tuple[int, ...] = (15, 25, 35, 50)
+CALIBRATE_STEPS: Tuple[int, ...] = (4000, 8000)
 #: The gate: on at least one low-resource task, random <= RANDOM_MAX and tau5 >= TAU5_MIN.
 GATE_RANDOM_MAX, GATE_TAU5_MIN = 0.40, 0.60
 
@@ -1636,6 +1649,7 @@ def run_calibration(
         if chosen:
             break
     record = {
+        "grid": {"demos_low": list(demos), "steps": list(steps)},
         "tried": tried,
         "chosen": chosen,
         "seed": config.seeds[0],

@@ -258,7 +258,25 @@ def _calibration_lines(cal: Optional[Mapping[str, Any]], cfg: Mapping[str, Any])
             + ("; this page uses it." if same else "; **this page uses another setting**.")
         )
     else:
-        out.append("No tried setting passed the gate.")
+        from tempsample_rs.experiments.panda import CALIBRATE_DEMOS, CALIBRATE_STEPS
+
+        grid = cal.get("grid", {})
+        tried = {(t["steps"], t["demos_low"]) for t in cal["tried"]}
+        untried = [
+            f"{n} demos / {s} steps"
+            for s in CALIBRATE_STEPS
+            for n in CALIBRATE_DEMOS
+            if (s, n) not in tried
+        ]
+        out.append(
+            "No tried setting passed the gate"
+            + (
+                f" (searched: demos {grid.get('demos_low')} x steps {grid.get('steps')}). Not "
+                f"tried from the default search range: {', '.join(untried)}."
+                if untried
+                else "."
+            )
+        )
     return out
 
 
@@ -419,11 +437,101 @@ def _reading(
             f"[{_pts(vt['ci'][0])}, {_pts(vt['ci'][1])}], Holm p = {_p(vt['p_holm'])}."
         )
     cfg = results["config"]
+    out += _curve_reading(results) + _loss_reading(results)
     others = [s for s in cfg["samplers"] if s not in ("random", "tau5", "cosine_warm")]
     for s in others:
         runs = _runs(results, s)
         if runs and len(runs) == 1:
             out.append(f"- `{s}` rests on one seed: its row is an observation, not a comparison.")
+    return out
+
+
+_ABLATIONS = (
+    (
+        "panda-schedules",
+        "the paper's schedule table (cosine / linear / exponential x warming / decay)",
+        "tempsample experiment panda --samplers cosine_warm,cosine_decay,linear_warm,"
+        "linear_decay,exp_warm,exp_decay --page-name panda-schedules",
+    ),
+    (
+        "panda-imbalance",
+        "the imbalance ratio (200 / 100 / 50 high-resource demos)",
+        "tempsample experiment panda --imbalance 200,100,50 --samplers random,tau5,cosine_warm",
+    ),
+)
+
+
+def _ablation_lines(out: Path) -> List[str]:
+    lines = []
+    for name, what, command in _ABLATIONS:
+        if (out / f"{name}.md").exists():
+            lines.append(f"- {what}: [{name}.md]({name}.md)")
+        else:
+            lines.append(f"- {what}: **not run** on this suite (compute); command: `{command}`")
+    return lines
+
+
+def _curve_reading(results: Mapping[str, Any]) -> List[str]:
+    """Best mean success over samplers per task at each curve point and at the end."""
+    cfg = results["config"]
+    points = [f"{100 * p:.0f}%" for p in cfg["curve_points"]] + ["end"]
+    best: Dict[str, List[float]] = {}
+    for s in cfg["samplers"]:
+        runs = [r for r in _runs(results, s).values() if r["curve"]["per_task"]]
+        if not runs or len(runs[0]["curve"]["per_task"]) != len(cfg["curve_points"]):
+            continue
+        for t in cfg["tasks"]:
+            ys = np.mean(
+                [[c[t]["rate"] for c in r["curve"]["per_task"]] + [r["per_task"][t]["rate"]]
+                 for r in runs],
+                axis=0,
+            )  # fmt: skip
+            best[t] = list(np.maximum(best.get(t, ys), ys))
+    if not best:
+        return []
+    cells = "; ".join(f"{t} " + " / ".join(f"{100 * v:.0f}" for v in best[t]) for t in cfg["tasks"])
+    return [
+        f"- Best success of any sampler (%, mean over its seeds) at {' / '.join(points)} of "
+        f"training: {cells}."
+    ]
+
+
+def _loss_reading(results: Mapping[str, Any]) -> List[str]:
+    """Held-out loss at the end per group, and where a sampler's loss rose from its minimum."""
+    high, low = _groups(results["config"])
+    parts, rises = [], []
+    for s in results["config"]["samplers"]:
+        runs = [r for r in _runs(results, s).values() if r["val_loss"]["steps"]]
+        if not runs:
+            continue
+        steps = runs[0]["val_loss"]["steps"]
+        curves = {
+            g: np.mean([[r["val_loss"]["tasks"][t] for t in tasks] for r in runs], axis=(0, 1))
+            for g, tasks in (("high", high), ("low", low))
+            if tasks
+        }
+        parts.append(
+            f"`{s}` " + " / ".join(f"{curves[g][-1]:.4f}" for g in ("high", "low") if g in curves)
+        )
+        for g, c in curves.items():
+            i = int(np.argmin(c))
+            if i < len(c) - 1 and c[-1] > c[i] * 1.02:
+                rises.append(
+                    f"`{s}` {g}-resource: lowest at step {steps[i]}, "
+                    f"{100 * (c[-1] / c[i] - 1):.0f}% higher at the end"
+                )
+    if not parts:
+        return []
+    out = [
+        "- Held-out BC loss at the end, high / low-resource mean (lower is better): "
+        + ", ".join(parts)
+        + "."
+    ]
+    out.append(
+        "- Rising held-out loss (over-fitting or forgetting, > 2% above its minimum): "
+        + ("; ".join(rises) if rises else "none: every sampler's group losses end at their lowest")
+        + "."
+    )
     return out
 
 
@@ -551,6 +659,10 @@ def write_page(
         "initial states, the last point the final evaluation) and held-out BC loss per task:",
         "",
         f"![success and held-out loss per task]({png.name})",
+        "",
+        "## Ablations",
+        "",
+        *_ablation_lines(out),
         "",
         "## Per seed and task (Wilson 95% intervals)",
         "",
