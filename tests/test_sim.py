@@ -66,7 +66,7 @@ def test_unknown_task_and_bad_arguments_raise():
     with pytest.raises(InvalidArgumentError, match="unknown task"):
         PandaEnv("fold_towel")
     with pytest.raises(InvalidArgumentError):
-        get_task(7)
+        get_task(8)
     env = PandaEnv("press_button")
     with pytest.raises(InvalidArgumentError, match="reset"):
         env.step(np.zeros(ACTION_SIZE))

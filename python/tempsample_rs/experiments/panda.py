@@ -1606,6 +1606,17 @@ def gate_check(results: Mapping[str, Any], seed: Optional[int] = None) -> Dict[s
             "passes": r <= GATE_RANDOM_MAX and f >= GATE_TAU5_MIN,
         }
     out["passed"] = any(v["passes"] for v in out["tasks"].values())
+    out["high_tasks"] = {
+        t: {
+            "random": runs["random"]["per_task"][t]["rate"],
+            "tau5": runs["tau5"]["per_task"][t]["rate"],
+        }
+        for t in cfg["tasks"]
+        if t not in cfg["low_tasks"]
+    }
+    out["run_seconds"] = {
+        s: runs[s]["train_seconds"] + runs[s]["eval_seconds"] for s in ("random", "tau5")
+    }
     return out
 
 

@@ -224,16 +224,27 @@ def _gate_lines(gate: Mapping[str, Any]) -> List[str]:
 
 def calibration_table(cal: Mapping[str, Any]) -> str:
     """The calibration search: one row per tried (steps, demos) setting."""
-    lines = ["| steps | low-resource demos | per low-resource task: random / tau 5 (%) | gate |"]
-    lines.append("|---|---|---|---|")
+    lines = [
+        "| steps | low-resource demos | per low-resource task: random / tau 5 (%) | gate | "
+        "high-resource tasks: random / tau 5 (%) | run wall time, random / tau 5 (min) |"
+    ]
+    lines.append("|---|---|---|---|---|---|")
     for t in cal["tried"]:
         g = t["gate"]
-        cells = "; ".join(
-            f"{task} {100 * v['random']:.0f} / {100 * v['tau5']:.0f}"
-            for task, v in g["tasks"].items()
-        )
+
+        def cells(group: Mapping[str, Any]) -> str:
+            return "; ".join(
+                f"{task} {100 * v['random']:.0f} / {100 * v['tau5']:.0f}"
+                for task, v in group.items()
+            )
+
         verdict = {True: "holds", False: "fails", None: "-"}[g["passed"]]
-        lines.append(f"| {t['steps']} | {t['demos_low']} | {cells} | {verdict} |")
+        wall = g.get("run_seconds", {})
+        walls = " / ".join(f"{wall[s] / 60:.0f}" for s in ("random", "tau5") if s in wall)
+        lines.append(
+            f"| {t['steps']} | {t['demos_low']} | {cells(g['tasks'])} | {verdict} | "
+            f"{cells(g.get('high_tasks', {}))} | {walls or '-'} |"
+        )
     return "\n".join(lines)
 
 
@@ -245,7 +256,8 @@ def _calibration_lines(cal: Optional[Mapping[str, Any]], cfg: Mapping[str, Any])
         ]
     chosen = cal["chosen"]
     out = [
-        f"Calibration search (`--calibrate`, seed {cal['seed']}, {cal['seconds'] / 60:.1f} min), "
+        f"Calibration search (`--calibrate`, seed {cal['seed']}; the run wall times are those of "
+        "the invocation that trained them, on 2 worker processes of the shared machine), "
         "settings tried in order until the gate held:",
         "",
         calibration_table(cal),
@@ -371,6 +383,9 @@ def _protocol_line(results: Mapping[str, Any]) -> str:
         reduced.append(
             f"{', '.join(others)} rest on {_rests_on(n_other)} (full protocol: {len(full.seeds)})"
         )
+    missing = [s for s in full.samplers if s not in cfg["samplers"] or not _runs(results, s)]
+    if missing:
+        reduced.append(f"not run: {', '.join(f'`{s}`' for s in missing)}")
     if cfg["episodes"] < full.episodes:
         reduced.append(f"{cfg['episodes']} final episodes per task (full: {full.episodes})")
     if cfg["curve_episodes"] < full.curve_episodes or len(cfg["curve_points"]) < len(
@@ -381,8 +396,10 @@ def _protocol_line(results: Mapping[str, Any]) -> str:
             f"(full: {full.curve_episodes} at {len(full.curve_points)})"
         )
     if not reduced:
-        return "Protocol: the full one (>= 6 seeds for random / tau 5 / cosine warming, 40 final "
-        "and 10 curve episodes per task)."
+        return (
+            "Protocol: the full one (>= 6 seeds for random / tau 5 / cosine warming, 40 final "
+            "and 10 curve episodes per task)."
+        )
     return "**Reduced protocol** (compute): " + "; ".join(reduced) + "."
 
 
