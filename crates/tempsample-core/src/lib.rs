@@ -8,6 +8,7 @@
 //! - [`locality`]: shard-local frame order (windows of blocks that never cross a shard).
 //! - [`simd`]: AVX-512 versions of the sampler's hot loops (chosen at run time, bit-identical).
 //! - [`partition`]: splitting global batches over ranks and DataLoader workers.
+//! - [`resize`]: antialiased bilinear image resizing (Pillow's BILINEAR), uint8, GIL-free.
 //! - [`store`]: the sharded safetensors trajectory store (writer, mmap reader, window gather).
 
 // The vector kernels' plumbing (simd.rs and the tables it reads) is compiled everywhere but only
@@ -24,6 +25,7 @@ pub mod mixture;
 pub mod parallel;
 pub mod partition;
 pub mod permutation;
+pub mod resize;
 pub mod rng;
 pub mod sampler;
 pub mod schedule;

@@ -2,11 +2,13 @@
 
 use pyo3::prelude::*;
 
+mod batch;
 mod checksum;
 mod column_pool;
 mod convert;
 mod engine;
 mod errors;
+mod resize;
 mod store;
 
 #[pymodule(gil_used = false)]
@@ -19,5 +21,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(checksum::crc32c, m)?)?;
     engine::register(m)?;
     store::register(m)?;
+    batch::register(m)?;
+    m.add_function(wrap_pyfunction!(resize::resize_images, m)?)?;
     Ok(())
 }
