@@ -189,7 +189,16 @@ class LeRobotReader:
 
     Attributes are those of :class:`~tempsample_rs.ingest.combine.SourceReader`; ``metadata``
     holds ``fps``, ``codebase_version``, ``robot_type``, ``tasks`` and (after reading)
-    ``multi_task_episodes``, the source episodes whose frames name more than one task.
+    ``multi_task_episodes``, the source episodes whose frames name more than one task. A
+    store has one task per episode, so such an episode is labelled with its first frame's
+    task; ``warnings`` (printed by ``tempsample ingest`` and kept in the report) says which
+    episodes and how many frames that relabelled.
+
+    Task numbers: the store numbers its tasks by first appearance in episode order (and
+    namespaces their names), so its ``task_index`` is generally not LeRobot's (which
+    ``modify_tasks`` also renumbers). Each episode reports its source ``task_index``;
+    ``sources.json`` keeps the mapping, store task -> LeRobot ``task_index`` values
+    (``source_task_index``).
     """
 
     format = "lerobot"
@@ -279,9 +288,66 @@ class LeRobotReader:
             "tasks": {str(k): v for k, v in sorted(self.tasks.items())},
             "multi_task_episodes": [],
         }
+        stats = self._load_stats()
+        if stats:
+            self.metadata["stats"] = stats
+        self._relabelled: List[Tuple[int, str, int, int, List[str]]] = []
         self.unit: Optional[Dict[str, Any]] = None  # set on a unit reader (unit_reader)
 
+    @property
+    def warnings(self) -> List[str]:
+        """What the user must know about the episodes read so far (relabelled tasks)."""
+        if not self._relabelled:
+            return []
+        frames = sum(r[2] for r in self._relabelled)
+        shown = "; ".join(
+            f"episode {e}: {k} of {n} frames had {', '.join(map(repr, other))}, labelled {task!r}"
+            for e, task, k, n, other in self._relabelled[:5]
+        )
+        more = f"; and {len(self._relabelled) - 5} more" if len(self._relabelled) > 5 else ""
+        return [
+            f"{self.name}: {len(self._relabelled)} episode(s) change task within the episode "
+            f"({frames} frames); a store has one task per episode, so each is labelled with "
+            f"its first frame's task: {shown}{more}"
+        ]
+
     # -- metadata --------------------------------------------------------------------------
+
+    def _load_stats(self) -> Dict[str, Dict[str, Any]]:
+        """The source's ``meta/stats.json`` for the imported features (LeRobot v3 adds the
+        quantiles ``q01`` .. ``q99`` that its QUANTILES / QUANTILE10 normalisation uses),
+        kept as it is: the store's own statistics have no quantiles. Entries whose shape is
+        not the feature's are left out."""
+        path = self.path / "meta" / "stats.json"
+        if not path.is_file():
+            return {}
+        doc = _load_json(path)
+        if not isinstance(doc, dict):
+            raise IngestError(f"{path}: expected an object of feature -> statistics")
+        keys = ("mean", "std", "min", "max", "q01", "q10", "q50", "q90", "q99")
+        out: Dict[str, Dict[str, Any]] = {}
+        for name, spec in self.features.items():
+            entry = doc.get(name)
+            if not isinstance(entry, dict):
+                continue
+            kept: Dict[str, Any] = {}
+            for key in keys:
+                if key not in entry:
+                    continue
+                try:
+                    value = np.asarray(entry[key], dtype=np.float64)
+                except (TypeError, ValueError):
+                    continue
+                if list(value.shape) == list(spec["shape"]):
+                    kept[key] = value.tolist()
+            count = entry.get("count")
+            if isinstance(count, list) and len(count) == 1:
+                count = count[0]
+            if isinstance(count, int) and not isinstance(count, bool):
+                kept["count"] = count
+            if kept:
+                out[name] = kept
+        return out
 
     def _load_tasks(self) -> Dict[int, str]:
         meta = self.path / "meta"
@@ -438,6 +504,8 @@ class LeRobotReader:
         """Yields the episodes in ``episode_index`` order (see the module docstring)."""
         cached: Optional[Tuple[Path, Dict[str, np.ndarray], Dict[str, np.ndarray]]] = None
         multi = self.metadata["multi_task_episodes"]
+        multi.clear()
+        self._relabelled = []
         for row in self._episodes:
             e = int(row["episode_index"])
             length = int(row["length"])
@@ -497,13 +565,22 @@ class LeRobotReader:
                         f"{int(stop) - start}, but field length = {length}"
                     )
             task = self._task(row, meta, lo, hi, path, e)
+            source_task = int(meta["task_index"][lo]) if "task_index" in meta else None
             if "task_index" in meta and (meta["task_index"][lo:hi] != meta["task_index"][lo]).any():
                 multi.append(e)
+                others = meta["task_index"][lo:hi]
+                changed = others != others[0]
+                other = [
+                    self.tasks.get(int(t), f"task_index {int(t)}")
+                    for t in np.unique(others[changed])
+                ]
+                self._relabelled.append((e, task, int(changed.sum()), length, other))
             yield SourceEpisode(
                 task=task,
                 instruction=task,
                 data={k: v[lo:hi] for k, v in data.items()},
                 source_index=e,
+                source_task_index=source_task,
             )
 
     def _task(
