@@ -407,7 +407,9 @@ impl StoreCore {
     ) -> PyResult<Bound<'py, PyBytes>> {
         let store = &*self.inner;
         let f = store.feature_index(feature).map_err(store_error)?;
-        let bytes = py.detach(|| store.read_encoded(f, index)).map_err(store_error)?;
+        let bytes = py
+            .detach(|| store.read_encoded(f, index))
+            .map_err(store_error)?;
         Ok(PyBytes::new(py, &bytes))
     }
 
