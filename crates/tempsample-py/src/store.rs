@@ -27,7 +27,9 @@ fn to_py(e: StoreError) -> PyErr {
         | StoreError::SizeMismatch { .. }
         | StoreError::BadShardHeader { .. }
         | StoreError::BadEpisodeTable { .. }
-        | StoreError::ChecksumMismatch { .. } => "StoreCorruptError",
+        | StoreError::ChecksumMismatch { .. }
+        | StoreError::NotRegularFile { .. }
+        | StoreError::TooLarge { .. } => "StoreCorruptError",
         StoreError::InvalidSchema { .. } | StoreError::Schema { .. } => "SchemaError",
         StoreError::UnknownFeature { .. } => "UnknownFeatureError",
         StoreError::IndexOutOfRange { .. } => "GatherIndexError",

@@ -73,6 +73,21 @@ pub enum StoreError {
     #[error("{path}: shard {shard} is not present (a lazily opened store maps shards on demand; fetch the file first)")]
     ShardNotPresent { path: PathBuf, shard: usize },
 
+    /// A path the store lists that is a FIFO, device, socket or directory: opening a FIFO
+    /// would block forever, so it is refused before anything reads from it.
+    #[error("{path}: is a {kind}, not a regular file")]
+    NotRegularFile { path: PathBuf, kind: &'static str },
+
+    /// A file (or a count it declares) larger than the reader's limit or than the memory it
+    /// could allocate.
+    #[error("{path}: {what} is {size} bytes, more than {limit}")]
+    TooLarge {
+        path: PathBuf,
+        what: &'static str,
+        size: u64,
+        limit: String,
+    },
+
     /// A file whose xxh3-64 checksum differs from the manifest.
     #[error(
         "{path}: xxh3-64 checksum is {actual:016x}, manifest says {expected:016x} (data corrupted)"

@@ -2,6 +2,7 @@
 
 use std::fs::{self, File, OpenOptions};
 use std::io::{Read, Seek, SeekFrom, Write};
+use std::os::unix::fs::{FileTypeExt, OpenOptionsExt};
 use std::os::unix::io::AsRawFd;
 use std::path::{Path, PathBuf};
 
@@ -39,10 +40,49 @@ pub fn fsync_dir(dir: &Path) -> Result<()> {
         .map_err(|e| StoreError::io(dir, "fsync directory", e))
 }
 
+/// What a non-regular file is, for the message; `None` for a regular file.
+pub fn irregular_kind(ft: fs::FileType) -> Option<&'static str> {
+    if ft.is_file() {
+        None
+    } else if ft.is_dir() {
+        Some("directory")
+    } else if ft.is_fifo() {
+        Some("FIFO (named pipe)")
+    } else if ft.is_socket() {
+        Some("socket")
+    } else if ft.is_char_device() || ft.is_block_device() {
+        Some("device")
+    } else {
+        Some("special file")
+    }
+}
+
+/// Opens a file the store lists for reading, refusing anything but a regular file. The open
+/// is non-blocking, so a FIFO swapped in after a check cannot hang it (reading a regular
+/// file ignores the flag); the type is then checked on the open descriptor itself.
+pub fn open_regular(path: &Path) -> Result<File> {
+    let file = OpenOptions::new()
+        .read(true)
+        .custom_flags(libc::O_NONBLOCK)
+        .open(path)
+        .map_err(|e| StoreError::io(path, "open", e))?;
+    let ft = file
+        .metadata()
+        .map_err(|e| StoreError::io(path, "stat", e))?
+        .file_type();
+    if let Some(kind) = irregular_kind(ft) {
+        return Err(StoreError::NotRegularFile {
+            path: path.into(),
+            kind,
+        });
+    }
+    Ok(file)
+}
+
 /// xxh3-64 (seed 0) and length of a whole file, read with plain reads: unlike an mmap, a file that shrinks under
 /// us gives a short read, not a SIGBUS.
 pub fn hash_file(path: &Path) -> Result<(u64, u64)> {
-    let mut f = File::open(path).map_err(|e| StoreError::io(path, "open", e))?;
+    let mut f = open_regular(path)?;
     let mut hasher = xxhash_rust::xxh3::Xxh3Default::new();
     let mut buf = vec![0u8; 1 << 20];
     let mut total = 0u64;

@@ -215,7 +215,8 @@ fn ser_hex<S: Serializer>(v: &u64, s: S) -> std::result::Result<S::Ok, S::Error>
 
 fn de_hex<'de, D: Deserializer<'de>>(d: D) -> std::result::Result<u64, D::Error> {
     let s = String::deserialize(d)?;
-    if s.len() != 16 {
+    // `from_str_radix` accepts a leading sign ("+123456789abcdef"): require 16 hex digits.
+    if s.len() != 16 || !s.bytes().all(|b| b.is_ascii_hexdigit()) {
         return Err(de::Error::custom(format!(
             "checksum {s:?} is not 16 hex digits"
         )));

@@ -28,8 +28,8 @@ pub use manifest::{
 pub use reader::{Advice, Store};
 pub use safetensors::MAX_HEADER_BYTES;
 pub use stats::{
-    f16_to_f64, Moments, StatsAccumulator, MAX_TASK_STATS_ELEMENTS, STATS_FILE, STATS_FORMAT,
-    STATS_VERSION,
+    f16_to_f64, Moments, StatsAccumulator, MAX_STATS_BYTES, MAX_TASK_STATS_ELEMENTS, STATS_FILE,
+    STATS_FORMAT, STATS_VERSION,
 };
 pub use table::Episode;
 pub use writer::{EpisodeData, StoreWriter, WriterOptions};

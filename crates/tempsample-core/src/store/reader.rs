@@ -1,6 +1,6 @@
 //! Opening a store: cheap consistency checks, then one read-only mmap per shard.
 
-use std::fs::{self, File};
+use std::fs;
 use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
@@ -10,12 +10,13 @@ use memmap2::{Advice as MmapAdvice, Mmap};
 use super::error::{Result, StoreError};
 use rayon::prelude::*;
 
-use super::fsutil::hash_file;
+use super::fsutil::{hash_file, irregular_kind, open_regular};
 use super::manifest::{
     confine, Manifest, Schema, ShardEntry, LOCK_FILE, MANIFEST_FILE, MAX_MANIFEST_BYTES, SHARDS_DIR,
 };
 use super::safetensors::{check_header, header_len};
-use super::table::{self, Episode};
+use super::stats::MAX_STATS_BYTES;
+use super::table::{self, try_vec, Episode};
 use crate::parallel as pool;
 
 /// Access pattern hint passed to `madvise` for every shard.
@@ -205,10 +206,22 @@ impl Store {
         let tpath = root.join(&manifest.episodes.file);
         // Size first: a table that is not the size the manifest says is never read.
         check_size(&tpath, manifest.episodes.num_bytes)?;
-        let table_bytes = read_exact_len(&tpath, manifest.episodes.num_bytes)?;
-        let episodes = table::decode(&tpath, &table_bytes, manifest.episodes.num_episodes)?;
-        check_episodes(&tpath, &manifest, &episodes)?;
-        let mut starts = Vec::with_capacity(episodes.len() + 1);
+        let table_file = open_regular(&tpath)?;
+        let mut tiling = Tiling::new(&tpath, &manifest);
+        let episodes = table::decode(
+            &tpath,
+            manifest.episodes.num_bytes,
+            manifest.episodes.num_episodes,
+            |buf, at| {
+                table_file
+                    .read_exact_at(buf, at)
+                    .map_err(|e| StoreError::io(&tpath, "read", e))
+            },
+            |i, e| tiling.entry(i, e),
+        )?;
+        drop(table_file);
+        tiling.finish()?;
+        let mut starts = try_vec(&tpath, "the episode start offsets", episodes.len() + 1)?;
         let mut at = 0u64;
         starts.push(0);
         for e in &episodes {
@@ -218,7 +231,9 @@ impl Store {
 
         if let Some(st) = &manifest.stats {
             confine(&mpath, &canonical_root, root, "stats.file", &st.file)?;
-            check_size(&root.join(&st.file), st.num_bytes)?;
+            let spath = root.join(&st.file);
+            check_size(&spath, st.num_bytes)?;
+            check_stats_size(&spath, st.num_bytes)?;
         }
 
         let open_one = |(i, entry): (usize, &ShardEntry)| {
@@ -285,15 +300,12 @@ impl Store {
             }
         }
         let row_bytes = manifest.features.0.iter().map(|f| f.row_bytes()).collect();
-        let mut recs: Vec<EpRec> = episodes
-            .iter()
-            .zip(&starts)
-            .map(|(e, &start)| EpRec {
-                start,
-                shard: e.shard,
-                task: e.task,
-            })
-            .collect();
+        let mut recs: Vec<EpRec> = try_vec(&tpath, "the episode lookup", episodes.len() + 1)?;
+        recs.extend(episodes.iter().zip(&starts).map(|(e, &start)| EpRec {
+            start,
+            shard: e.shard,
+            task: e.task,
+        }));
         recs.push(EpRec {
             start: at,
             shard: 0,
@@ -475,6 +487,7 @@ impl Store {
         };
         let path = self.root.join(&st.file);
         check_size(&path, st.num_bytes)?;
+        check_stats_size(&path, st.num_bytes)?;
         let bytes = read_exact_len(&path, st.num_bytes)?;
         let hash = xxhash_rust::xxh3::xxh3_64(&bytes);
         if hash != st.xxh3_64 {
@@ -593,28 +606,48 @@ fn find_episode(recs: &[EpRec], buckets: &[u32], shift: u32, index: u64) -> usiz
 }
 
 /// The table must tile the shards in order: episode after episode, each inside its shard.
-fn check_episodes(path: &Path, m: &Manifest, episodes: &[Episode]) -> Result<()> {
-    let bad = |reason: String| {
+/// Fed one entry at a time while the table is read, so a bad table stops at its first bad
+/// entry.
+struct Tiling<'a> {
+    path: &'a Path,
+    m: &'a Manifest,
+    shard: usize,
+    row: u64,
+    frames: u64,
+}
+
+impl<'a> Tiling<'a> {
+    fn new(path: &'a Path, m: &'a Manifest) -> Self {
+        Tiling {
+            path,
+            m,
+            shard: 0,
+            row: 0,
+            frames: 0,
+        }
+    }
+
+    fn bad(&self, reason: String) -> Result<()> {
         Err(StoreError::BadEpisodeTable {
-            path: path.into(),
+            path: self.path.into(),
             reason,
         })
-    };
-    let (mut shard, mut row) = (0usize, 0u64);
-    let mut frames = 0u64;
-    for (i, e) in episodes.iter().enumerate() {
+    }
+
+    fn entry(&mut self, i: usize, e: &Episode) -> Result<()> {
+        let m = self.m;
         if e.task as usize >= m.tasks.len() {
-            return bad(format!(
+            return self.bad(format!(
                 "episode {i} has task {} but the manifest lists {} tasks",
                 e.task,
                 m.tasks.len()
             ));
         }
         if e.length == 0 {
-            return bad(format!("episode {i} has length 0"));
+            return self.bad(format!("episode {i} has length 0"));
         }
         let Some(s) = m.shards.get(e.shard as usize) else {
-            return bad(format!(
+            return self.bad(format!(
                 "episode {i} points at shard {} but the manifest lists {} shards",
                 e.shard,
                 m.shards.len()
@@ -622,7 +655,7 @@ fn check_episodes(path: &Path, m: &Manifest, episodes: &[Episode]) -> Result<()>
         };
         let end = e.first_row.checked_add(e.length);
         if !matches!(end, Some(end) if end <= s.num_frames) {
-            return bad(format!(
+            return self.bad(format!(
                 "episode {i} points at rows [{}, {}) of shard {} ({}), which holds {} frames",
                 e.first_row,
                 e.first_row as u128 + e.length as u128,
@@ -631,42 +664,63 @@ fn check_episodes(path: &Path, m: &Manifest, episodes: &[Episode]) -> Result<()>
                 s.num_frames
             ));
         }
-        if shard < m.shards.len() && row == m.shards[shard].num_frames {
-            shard += 1;
-            row = 0;
+        if self.shard < m.shards.len() && self.row == m.shards[self.shard].num_frames {
+            self.shard += 1;
+            self.row = 0;
         }
-        if e.shard as usize != shard || e.first_row != row {
-            return bad(format!(
-                "episode {i} starts at shard {} row {}, expected shard {shard} row {row} \
+        if e.shard as usize != self.shard || e.first_row != self.row {
+            return self.bad(format!(
+                "episode {i} starts at shard {} row {}, expected shard {} row {} \
                  (episodes must tile the shards in order)",
-                e.shard, e.first_row
+                e.shard, e.first_row, self.shard, self.row
             ));
         }
-        row += e.length;
-        frames += e.length;
+        self.row += e.length;
+        let Some(frames) = self.frames.checked_add(e.length) else {
+            return self.bad(format!("episodes up to {i} hold more than 2^64 frames"));
+        };
+        self.frames = frames;
+        Ok(())
     }
-    let covered = match m.shards.len() {
-        0 => true,
-        n => shard == n - 1 && row == m.shards[n - 1].num_frames,
-    };
-    if !covered || frames != m.totals.num_frames {
-        return bad(format!(
-            "episodes cover {frames} frames ending at shard {shard} row {row}, but the manifest lists \
-             {} frames in {} shards",
-            m.totals.num_frames,
-            m.shards.len()
-        ));
+
+    fn finish(&self) -> Result<()> {
+        let m = self.m;
+        let covered = match m.shards.len() {
+            0 => true,
+            n => self.shard == n - 1 && self.row == m.shards[n - 1].num_frames,
+        };
+        if !covered || self.frames != m.totals.num_frames {
+            return self.bad(format!(
+                "episodes cover {} frames ending at shard {} row {}, but the manifest lists \
+                 {} frames in {} shards",
+                self.frames,
+                self.shard,
+                self.row,
+                m.totals.num_frames,
+                m.shards.len()
+            ));
+        }
+        Ok(())
     }
-    Ok(())
 }
 
 /// Reads a text file of at most `limit` bytes; a larger one is an error, never a huge read.
 fn read_capped(path: &Path, limit: u64) -> std::io::Result<String> {
     use std::io::Read;
+    use std::os::unix::fs::OpenOptionsExt;
     let mut text = String::new();
-    File::open(path)?
-        .take(limit + 1)
-        .read_to_string(&mut text)?;
+    // Non-blocking, so a FIFO put in place of the file cannot hang the open.
+    let file = fs::OpenOptions::new()
+        .read(true)
+        .custom_flags(libc::O_NONBLOCK)
+        .open(path)?;
+    if let Some(kind) = irregular_kind(file.metadata()?.file_type()) {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            format!("is a {kind}, not a regular file"),
+        ));
+    }
+    file.take(limit + 1).read_to_string(&mut text)?;
     if text.len() as u64 > limit {
         return Err(std::io::Error::new(
             std::io::ErrorKind::InvalidInput,
@@ -676,11 +730,28 @@ fn read_capped(path: &Path, limit: u64) -> std::io::Result<String> {
     Ok(text)
 }
 
+fn check_stats_size(path: &Path, len: u64) -> Result<()> {
+    if len > MAX_STATS_BYTES {
+        return Err(StoreError::TooLarge {
+            path: path.into(),
+            what: "stats.json",
+            size: len,
+            limit: format!("the {MAX_STATS_BYTES} bytes statistics may hold"),
+        });
+    }
+    Ok(())
+}
+
 /// The file at `path` must be exactly `expected` bytes long.
 fn check_size(path: &Path, expected: u64) -> Result<()> {
-    let len = fs::metadata(path)
-        .map_err(|e| StoreError::io(path, "open", e))?
-        .len();
+    let meta = fs::metadata(path).map_err(|e| StoreError::io(path, "open", e))?;
+    if let Some(kind) = irregular_kind(meta.file_type()) {
+        return Err(StoreError::NotRegularFile {
+            path: path.into(),
+            kind,
+        });
+    }
+    let len = meta.len();
     if len != expected {
         return Err(StoreError::SizeMismatch {
             path: path.into(),
@@ -693,8 +764,9 @@ fn check_size(path: &Path, expected: u64) -> Result<()> {
 
 /// Reads exactly `len` bytes (a size already checked against the manifest and the file).
 fn read_exact_len(path: &Path, len: u64) -> Result<Vec<u8>> {
-    let file = File::open(path).map_err(|e| StoreError::io(path, "open", e))?;
-    let mut buf = vec![0u8; len as usize];
+    let file = open_regular(path)?;
+    let mut buf: Vec<u8> = try_vec(path, "the file", len as usize)?;
+    buf.resize(len as usize, 0);
     file.read_exact_at(&mut buf, 0)
         .map_err(|e| StoreError::io(path, "read", e))?;
     Ok(buf)
@@ -707,7 +779,7 @@ fn open_shard(
     num_bytes: u64,
     advice: Advice,
 ) -> Result<Shard> {
-    let file = File::open(path).map_err(|e| StoreError::io(path, "open", e))?;
+    let file = open_regular(path)?;
     let len = file
         .metadata()
         .map_err(|e| StoreError::io(path, "stat", e))?

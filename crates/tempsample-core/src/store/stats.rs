@@ -29,6 +29,11 @@ pub const STATS_FILE: &str = "stats.json";
 /// statistics only.
 pub const MAX_TASK_STATS_ELEMENTS: u64 = 1024;
 
+/// The largest `stats.json` a reader loads (a few numbers per feature element: this leaves
+/// room for features of tens of millions of elements), so that a size a manifest declares
+/// never sizes a read on its own.
+pub const MAX_STATS_BYTES: u64 = 1 << 30;
+
 /// Elements whose accumulators are updated together over all frames of a chunk (tens of KB:
 /// they stay in L1/L2).
 const BLOCK: usize = 1024;

@@ -45,53 +45,98 @@ fn u64_at(b: &[u8], at: usize) -> u64 {
     u64::from_le_bytes(b[at..at + 8].try_into().expect("8 bytes"))
 }
 
-/// Decodes the table; checks the header and that the byte count matches `expected_count`.
-pub fn decode(path: &Path, bytes: &[u8], expected_count: u64) -> Result<Vec<Episode>> {
+/// Entries read per piece: the table is read and checked piece by piece, so the count a
+/// file declares never sizes an allocation by itself (a sparse file declaring billions of
+/// episodes fails at its first bad entry, having allocated one piece).
+const PIECE_ENTRIES: usize = 1 << 15;
+
+/// A vector with room for `n` more items, or a typed error where the memory is not there.
+pub(crate) fn try_vec<T>(path: &Path, what: &'static str, n: usize) -> Result<Vec<T>> {
+    let mut v = Vec::new();
+    v.try_reserve_exact(n)
+        .map_err(|_| too_large(path, what, n, std::mem::size_of::<T>()))?;
+    Ok(v)
+}
+
+fn too_large(path: &Path, what: &'static str, n: usize, item: usize) -> StoreError {
+    StoreError::TooLarge {
+        path: path.into(),
+        what,
+        size: (n as u64).saturating_mul(item as u64),
+        limit: "the memory this process could allocate".into(),
+    }
+}
+
+/// Decodes a table of `len` bytes read through `read_at(buf, offset)`: checks the header and
+/// that the byte count matches `expected_count`, then hands each entry to `check` as it is
+/// read, before the next piece is read.
+pub fn decode(
+    path: &Path,
+    len: u64,
+    expected_count: u64,
+    mut read_at: impl FnMut(&mut [u8], u64) -> Result<()>,
+    mut check: impl FnMut(usize, &Episode) -> Result<()>,
+) -> Result<Vec<Episode>> {
     let bad = |reason: String| StoreError::BadEpisodeTable {
         path: path.into(),
         reason,
     };
-    if bytes.len() < HEADER_BYTES {
+    if len < HEADER_BYTES as u64 {
         return Err(bad(format!(
-            "{} bytes is shorter than the {HEADER_BYTES}-byte header",
-            bytes.len()
+            "{len} bytes is shorter than the {HEADER_BYTES}-byte header"
         )));
     }
-    if &bytes[..8] != MAGIC {
+    let mut head = [0u8; HEADER_BYTES];
+    read_at(&mut head, 0)?;
+    if &head[..8] != MAGIC {
         return Err(bad(format!(
             "magic is {:?}, expected {:?}",
-            &bytes[..8],
+            &head[..8],
             MAGIC
         )));
     }
-    let version = u32_at(bytes, 8);
+    let version = u32_at(&head, 8);
     if version != TABLE_VERSION {
         return Err(bad(format!(
             "table version is {version}, this library reads {TABLE_VERSION}"
         )));
     }
-    let count = u64_at(bytes, 16);
+    let count = u64_at(&head, 16);
     if count != expected_count {
         return Err(bad(format!(
             "header holds {count} episodes, manifest says {expected_count}"
         )));
     }
-    let body = (bytes.len() - HEADER_BYTES) as u64;
+    let body = len - HEADER_BYTES as u64;
     if count.checked_mul(ENTRY_BYTES as u64) != Some(body) {
         return Err(bad(format!(
             "{count} entries need {} bytes after the header, file has {body}",
             count.saturating_mul(ENTRY_BYTES as u64)
         )));
     }
-    Ok(bytes[HEADER_BYTES..]
-        .chunks_exact(ENTRY_BYTES)
-        .map(|c| Episode {
-            task: u32_at(c, 0),
-            shard: u32_at(c, 4),
-            first_row: u64_at(c, 8),
-            length: u64_at(c, 16),
-        })
-        .collect())
+    let mut episodes: Vec<Episode> = Vec::new();
+    let mut piece = vec![0u8; PIECE_ENTRIES.min(count as usize) * ENTRY_BYTES];
+    let mut done = 0u64;
+    while done < count {
+        let n = (count - done).min(PIECE_ENTRIES as u64) as usize;
+        let buf = &mut piece[..n * ENTRY_BYTES];
+        read_at(buf, HEADER_BYTES as u64 + done * ENTRY_BYTES as u64)?;
+        episodes
+            .try_reserve(n)
+            .map_err(|_| too_large(path, "the episode table", count as usize, ENTRY_BYTES))?;
+        for c in buf.chunks_exact(ENTRY_BYTES) {
+            let e = Episode {
+                task: u32_at(c, 0),
+                shard: u32_at(c, 4),
+                first_row: u64_at(c, 8),
+                length: u64_at(c, 16),
+            };
+            check(episodes.len(), &e)?;
+            episodes.push(e);
+        }
+        done += n as u64;
+    }
+    Ok(episodes)
 }
 
 #[cfg(test)]
@@ -117,18 +162,27 @@ mod tests {
         let bytes = encode(&eps);
         assert_eq!(bytes.len(), HEADER_BYTES + 2 * ENTRY_BYTES);
         let p = Path::new("episodes.bin");
-        assert_eq!(decode(p, &bytes, 2).unwrap(), eps);
-        assert!(decode(p, &bytes, 3)
+        let dec = |b: &[u8], n: u64| {
+            decode(
+                p,
+                b.len() as u64,
+                n,
+                |buf, at| {
+                    buf.copy_from_slice(&b[at as usize..at as usize + buf.len()]);
+                    Ok(())
+                },
+                |_, _| Ok(()),
+            )
+        };
+        assert_eq!(dec(&bytes, 2).unwrap(), eps);
+        assert!(dec(&bytes, 3)
             .unwrap_err()
             .to_string()
             .contains("manifest says 3"));
-        assert!(decode(p, &bytes[..bytes.len() - 1], 2).is_err());
+        assert!(dec(&bytes[..bytes.len() - 1], 2).is_err());
         let mut bad = bytes.clone();
         bad[0] = b'X';
-        assert!(decode(p, &bad, 2)
-            .unwrap_err()
-            .to_string()
-            .contains("magic"));
-        assert!(decode(p, &bytes[..10], 2).is_err());
+        assert!(dec(&bad, 2).unwrap_err().to_string().contains("magic"));
+        assert!(dec(&bytes[..10], 2).is_err());
     }
 }
