@@ -28,13 +28,13 @@ elements per frame: per-pixel statistics of images per task would make the file 
 from __future__ import annotations
 
 import hashlib
-import json
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Tuple, Union
 
 import numpy as np
 
 from tempsample_rs import _core
 from tempsample_rs.errors import InvalidArgumentError, StoreCorruptError, UnknownFeatureError
+from tempsample_rs.jsonfile import parse_json
 
 __all__ = [
     "DEFAULT_EPS",
@@ -480,8 +480,5 @@ def normalizer_for_store(
 
 def stats_from_json(text: str, features: Mapping[str, Mapping[str, Any]], where: str) -> Stats:
     """Parses and validates ``stats.json`` text."""
-    try:
-        doc = json.loads(text)
-    except ValueError as exc:
-        raise StoreCorruptError(f"{where}: not valid JSON: {exc}") from None
+    doc = parse_json(text, where, StoreCorruptError)
     return validate_stats(doc, features, where)

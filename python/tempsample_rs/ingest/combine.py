@@ -51,6 +51,7 @@ from typing import (
 import numpy as np
 
 from tempsample_rs.errors import IngestError, InvalidArgumentError
+from tempsample_rs.jsonfile import read_json
 
 __all__ = [
     "SOURCES_FILE",
@@ -430,9 +431,11 @@ def read_sources(store: Any) -> Optional[Dict[str, Any]]:
     if not path.exists():
         return None
     try:
-        meta = json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise IngestError(f"{path}: cannot read the sources sidecar: {exc}") from None
+        meta = read_json(path, IngestError)
+    except (FileNotFoundError, IngestError) as exc:
+        raise IngestError(f"cannot read the sources sidecar: {exc}") from None
+    if not isinstance(meta, dict):
+        raise IngestError(f"{path}: the sources sidecar is not a JSON object")
     if meta.get("format") != _SIDECAR_FORMAT or len(meta.get("task_dataset", ())) != st.num_tasks:
         raise IngestError(
             f"{path}: not a {_SIDECAR_FORMAT} file for this store "

@@ -31,7 +31,6 @@ Example::
 from __future__ import annotations
 
 import argparse
-import json
 import math
 from pathlib import Path
 from typing import Any, Dict, Iterator, List, Optional, Tuple
@@ -40,6 +39,7 @@ import numpy as np
 
 from tempsample_rs.errors import IngestError
 from tempsample_rs.ingest.combine import SourceEpisode, add_common_arguments, run_cli
+from tempsample_rs.jsonfile import open_regular, parse_json, read_json
 from tempsample_rs.store import DTYPES
 
 __all__ = ["LeRobotReader", "add_parser", "array_from_arrow", "open_reader", "run"]
@@ -63,26 +63,28 @@ def _pa() -> Any:
 
 def _load_json(path: Path) -> Any:
     try:
-        return json.loads(path.read_text())
+        return read_json(path, IngestError)
     except FileNotFoundError:
         raise IngestError(f"{path}: file not found (is this a LeRobot dataset?)") from None
-    except (OSError, ValueError) as exc:
-        raise IngestError(f"{path}: cannot parse JSON: {exc}") from None
 
 
 def _load_jsonl(path: Path) -> List[Dict[str, Any]]:
     rows = []
     try:
-        text = path.read_text()
+        with open_regular(path, IngestError) as f:
+            data = f.read()
     except FileNotFoundError:
         raise IngestError(f"{path}: file not found") from None
+    except OSError as exc:
+        raise IngestError(f"{path}: cannot read: {exc}") from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise IngestError(f"{path}: not UTF-8 text: {exc}") from None
     for i, line in enumerate(text.splitlines(), 1):
         if not line.strip():
             continue
-        try:
-            row = json.loads(line)
-        except ValueError as exc:
-            raise IngestError(f"{path}:{i}: cannot parse JSON: {exc}") from None
+        row = parse_json(line, f"{path}:{i}", IngestError)
         if not isinstance(row, dict):
             raise IngestError(f"{path}:{i}: expected a JSON object, got {row!r}")
         rows.append(row)

@@ -82,6 +82,7 @@ from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Seque
 import numpy as np
 
 from tempsample_rs.errors import IngestError, SchemaError
+from tempsample_rs.jsonfile import read_json
 from tempsample_rs.store import DTYPES
 
 __all__ = [
@@ -331,15 +332,12 @@ def load_mapping(config: Union[None, str, PathLike, Mapping[str, Any]] = None) -
         path = os.fspath(config)
         origin = path
         try:
-            with open(path) as f:
-                raw = json.load(f)
+            raw = read_json(path, MappingConfigError)
         except FileNotFoundError:
             raise MappingConfigError(
                 f"mapping file {path} does not exist (built-in mappings: "
                 f"{', '.join(BUILTIN_MAPPINGS)})"
             ) from None
-        except json.JSONDecodeError as exc:
-            raise MappingConfigError(f"{path}: not valid JSON: {exc}") from None
     _parse_mapping(raw, origin)
     return raw
 

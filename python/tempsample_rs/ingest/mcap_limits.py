@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any, Dict, Tuple, Union
 
 from tempsample_rs.errors import IngestError
+from tempsample_rs.jsonfile import open_regular
 
 __all__ = [
     "DEFAULT_MAX_RECORD_BYTES",
@@ -235,7 +236,7 @@ def check_mcap_record_sizes(
         raise TypeError(f"max_record_bytes must be an int, got {max_record_bytes!r}")
     path = Path(path)
     try:
-        f = open(path, "rb")
+        f = open_regular(path, McapSizeError)
     except OSError as exc:
         raise McapSizeError(f"{path}: cannot open: {exc}") from None
     with f:

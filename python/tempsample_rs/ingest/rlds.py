@@ -34,7 +34,6 @@ Example::
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import re
 from pathlib import Path
@@ -51,6 +50,7 @@ from tempsample_rs.ingest.tfrecord import (
     parse_record,
     read_records,
 )
+from tempsample_rs.jsonfile import read_json
 from tempsample_rs.store import DTYPES
 
 __all__ = ["INSTRUCTION_KEYS", "RLDSReader", "add_parser", "open_reader", "run"]
@@ -68,6 +68,25 @@ _FILE_RE = re.compile(
     r"^(?P<ds>.+)-(?P<split>[^-.]+)\.(?:tfrecord|array_record)"
     r"(?:-(?P<shard>\d+)-of-(?P<num>\d+))?(?:\.gz)?$"
 )
+
+
+def _inflate(data: bytes, size: int, where: str) -> bytes:
+    """zlib-decompresses one tensor of ``size`` bytes, stopping at ``size + 1``: a tensor that
+    inflates to more than its declared shape is refused before the excess is made."""
+    import zlib
+
+    d = zlib.decompressobj()
+    try:
+        out = d.decompress(data, size + 1)
+    except zlib.error as exc:
+        raise IngestError(f"{where}: bad zlib data: {exc}") from None
+    if len(out) > size:
+        raise IngestError(
+            f"{where}: a zlib tensor inflates to more than the {size} bytes its shape declares"
+        )
+    if not d.eof:
+        raise IngestError(f"{where}: zlib tensor is truncated ({len(out)} of {size} bytes)")
+    return out
 
 
 class _Leaf:
@@ -195,9 +214,9 @@ class RLDSReader:
     @staticmethod
     def _load_json(path: Path) -> Dict[str, Any]:
         try:
-            out = json.loads(path.read_text())
-        except (OSError, ValueError) as exc:
-            raise IngestError(f"{path}: cannot parse JSON: {exc}") from None
+            out = read_json(path, IngestError)
+        except FileNotFoundError:
+            raise IngestError(f"{path}: file not found") from None
         if not isinstance(out, dict):
             raise IngestError(f"{path}: expected a JSON object")
         return out
@@ -393,15 +412,16 @@ class RLDSReader:
                         f"{where}: {field} is {f.kind}, expected bytes_list ({leaf.encoding})"
                     )
                 chunks.extend(f.values())  # type: ignore[arg-type]
-            if leaf.encoding == "zlib":
-                import zlib
-
-                try:
-                    chunks = [zlib.decompress(c) for c in chunks]
-                except zlib.error as exc:
-                    raise IngestError(f"{where}: {field}: bad zlib data: {exc}") from None
-            blob = b"".join(chunks)
             want = t * leaf.size * target.itemsize
+            if leaf.encoding == "zlib":
+                if len(chunks) != t:
+                    raise IngestError(
+                        f"{where}: {field} holds {len(chunks)} tensors, expected {t} "
+                        f"(shape {leaf.shape}, {leaf.dtype})"
+                    )
+                size = leaf.size * target.itemsize
+                chunks = [_inflate(c, size, f"{where}: {field}") for c in chunks]
+            blob = b"".join(chunks)
             if len(chunks) != t or len(blob) != want:
                 raise IngestError(
                     f"{where}: {field} holds {len(chunks)} tensors / {len(blob)} bytes, "

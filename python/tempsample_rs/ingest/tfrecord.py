@@ -22,12 +22,14 @@ from __future__ import annotations
 import gzip
 import os
 import struct
+import zlib
 from pathlib import Path
 from typing import Any, Dict, Iterator, List, Optional, Tuple, Union
 
 import numpy as np
 
 from tempsample_rs.errors import IngestError
+from tempsample_rs.jsonfile import open_regular
 
 __all__ = [
     "ProtoError",
@@ -271,7 +273,7 @@ def read_records(
         raise TypeError(f"max_record_bytes must be an int, got {max_record_bytes!r}")
     path = Path(path)
     try:
-        raw = open(path, "rb")
+        raw = open_regular(path, TFRecordError)
     except OSError as exc:
         raise TFRecordError(f"{path}: cannot open: {exc}") from None
     with raw:
@@ -285,7 +287,7 @@ def read_records(
         while True:
             try:
                 header = f.read(12)
-            except (OSError, EOFError) as exc:
+            except (OSError, EOFError, zlib.error) as exc:  # zlib.error: corrupt gzip
                 raise TFRecordError(f"{path}: record {index} at byte {offset}: {exc}") from None
             if not header:
                 return
@@ -315,7 +317,7 @@ def read_records(
                 )
             try:
                 body = _read_upto(f, length + 4)
-            except (OSError, EOFError) as exc:
+            except (OSError, EOFError, zlib.error) as exc:  # zlib.error: corrupt gzip
                 raise TFRecordError(f"{path}: record {index} at byte {offset}: {exc}") from None
             if len(body) < length + 4:
                 raise TFRecordError(
