@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import struct
 import subprocess
 import sys
 import textwrap
@@ -17,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from tempsample_rs.errors import StoreCorruptError, StoreFormatError
+from tempsample_rs.ingest.mcap_limits import MCAP_MAGIC
 from tempsample_rs.store import Store, StoreWriter, verify
 
 SPEC = {"state": {"dtype": "float32", "shape": [3]}}
@@ -164,3 +166,289 @@ def test_signed_checksum_strings_are_refused(store, value):
     with pytest.raises(StoreFormatError, match="not 16 hex digits"):
         Store.open(store)
     assert len(verify(store)) == 1
+
+
+# -- MCAP: CRCs, bounded decompression, time jumps, gaps, files without a summary ---------------
+
+MCAP_MAPPING = {
+    "hz": 20,
+    "max_gap": 0.25,
+    "task": "t",
+    "features": {"s": {"topic": "/s", "fields": ["x"], "stamp": "log_time"}},
+}
+
+
+def _mcap(path: Path, times, topic_times=None, chunked=True, compression="none") -> Path:
+    """JSON messages {"x": [k, 2k]} on /s at `times` (ns), and on /t at `topic_times`."""
+    from mcap.writer import CompressionType, Writer
+
+    kind = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4}[compression]
+    with open(path, "wb") as f:
+        w = Writer(f, compression=kind, use_chunking=chunked, chunk_size=256, enable_data_crcs=True)
+        w.start()
+        cid = w.register_channel(topic="/s", message_encoding="json", schema_id=0)
+        tid = w.register_channel(topic="/t", message_encoding="json", schema_id=0)
+        for k, t in enumerate(times):
+            data = json.dumps({"x": [k, 2 * k]}).encode()
+            w.add_message(channel_id=cid, log_time=t, publish_time=t, data=data)
+        for t in topic_times or ():
+            w.add_message(channel_id=tid, log_time=t, publish_time=t, data=b'{"y": 1}')
+        w.finish()
+    return path
+
+
+MS = 1_000_000
+
+
+@pytest.mark.parametrize("chunked", [True, False])
+def test_mcap_flipped_value_is_a_crc_error(tmp_path, chunked):
+    from tempsample_rs.ingest.mcap import read_mcap_episode
+    from tempsample_rs.ingest.mcap_limits import McapCrcError
+
+    path = _mcap(tmp_path / "a.mcap", [k * 50 * MS for k in range(20)], chunked=chunked)
+    data = bytearray(path.read_bytes())
+    at = data.index(b'{"x": [7, 14]}')
+    data[at + 7] = ord("9")  # {"x": [9, 14]}: still valid JSON, a silently different value
+    path.write_bytes(bytes(data))
+    what = "Chunk at byte" if chunked else "data section"
+    with pytest.raises(McapCrcError, match=rf"a.mcap: {what}.*CRC-32"):
+        read_mcap_episode(path, MCAP_MAPPING)
+    ep = read_mcap_episode(path, MCAP_MAPPING, verify_crc=False)  # the unsafe opt-out
+    assert ep["features"]["s"][7].tolist() == [9.0, 14.0]
+
+
+def _lz4_bomb(path: Path, declared: int, inflated: int) -> Path:
+    """An MCAP file whose one lz4 chunk declares `declared` bytes and inflates to `inflated`."""
+    import lz4.frame
+
+    def record(op: int, body: bytes) -> bytes:
+        return struct.pack("<BQ", op, len(body)) + body
+
+    def s(text: bytes) -> bytes:
+        return struct.pack("<I", len(text)) + text
+
+    c = lz4.frame.LZ4FrameCompressor()
+    piece = bytes(16 << 20)
+    parts = [c.begin()] + [c.compress(piece) for _ in range(inflated // len(piece))] + [c.flush()]
+    payload = b"".join(parts)
+    chunk = struct.pack("<QQQI", 0, 0, declared, 0) + s(b"lz4") + struct.pack("<Q", len(payload))
+    body = MCAP_MAGIC + record(0x01, s(b"") + s(b"")) + record(0x06, chunk + payload)
+    path.write_bytes(body + record(0x02, struct.pack("<QQI", 0, 0, 0)) + MCAP_MAGIC)
+    return path
+
+
+def test_mcap_lz4_chunk_inflating_past_its_size_is_refused(tmp_path):
+    from tempsample_rs.ingest.mcap_limits import McapSizeError, check_mcap_record_sizes
+
+    bomb = _lz4_bomb(tmp_path / "bomb.mcap", declared=1000, inflated=1 << 30)
+    assert bomb.stat().st_size < 8 << 20
+    with pytest.raises(McapSizeError, match=r"bomb.mcap.*decompresses to more than 1001 bytes"):
+        check_mcap_record_sizes(bomb)
+    out = run_child(
+        """
+        from tempsample_rs.errors import IngestError
+        from tempsample_rs.ingest.mcap import read_mcap_episode
+        try:
+            read_mcap_episode(sys.argv[1], {"task": "t", "features": {"s": {"topic": "/s"}}})
+            print(json.dumps({"read": True}))
+        except IngestError as e:
+            print(json.dumps({"error": str(e)}))
+        """,
+        str(bomb),
+    )
+    assert "decompresses to more than" in out.get("error", ""), out
+
+
+TIME_CHILD = """
+from tempsample_rs.errors import IngestError
+from tempsample_rs.ingest.mcap import read_mcap_episode
+mapping = json.loads(sys.argv[2])
+try:
+    ep = read_mcap_episode(sys.argv[1], mapping)
+    print(json.dumps({"frames": len(ep["timestamp"])}))
+except IngestError as e:
+    print(json.dumps({"error": str(e)}))
+"""
+
+
+@pytest.mark.parametrize(
+    "last, max_gap, words",
+    [
+        ((1 << 64) - 1, 0.25, "outside [0, "),  # beyond int64 nanoseconds
+        ((1 << 63) - 1, float("inf"), "more than the 10000000 frames"),
+        (1 << 56, float("inf"), "more than the 10000000 frames"),
+        (1 << 56, 0.25, "gap of 72057593.588 s"),
+    ],
+)
+def test_mcap_time_jumps_are_typed_errors(tmp_path, last, max_gap, words):
+    path = _mcap(tmp_path / "jump.mcap", [k * 50 * MS for k in range(10)] + [last])
+    mapping = dict(MCAP_MAPPING, max_gap=max_gap)
+    out = run_child(TIME_CHILD, str(path), json.dumps(mapping))
+    assert words in out.get("error", ""), out
+    assert "jump.mcap" in out["error"]
+
+
+def test_mcap_max_gap_holds_past_the_last_message(tmp_path):
+    from tempsample_rs.errors import IngestError
+    from tempsample_rs.ingest.mcap import read_mcap_episode
+
+    # /s: 0 .. 0.5 s, then one message at 10.5 s; /t: every 50 ms up to 10.45 s. The clock
+    # ends at 10.45 s, so /s's last message inside it is the one at 0.5 s.
+    s_times = [k * 50 * MS for k in range(11)] + [10_500 * MS]
+    t_times = [k * 50 * MS for k in range(210)]
+    path = _mcap(tmp_path / "held.mcap", s_times, t_times)
+    mapping = dict(MCAP_MAPPING)
+    mapping["features"] = dict(
+        MCAP_MAPPING["features"], t={"topic": "/t", "fields": ["y"], "stamp": "log_time"}
+    )
+    with pytest.raises(IngestError, match=r"held.mcap: topic /s has a gap.*held for 9.950 s"):
+        read_mcap_episode(path, mapping)
+    assert len(read_mcap_episode(path, dict(mapping, max_gap=11))["timestamp"]) == 210
+
+
+def test_mcap_without_footer_is_read_by_scanning(tmp_path):
+    from tempsample_rs.ingest.mcap import read_mcap_episode
+
+    times = [k * 50 * MS for k in range(20)]
+    path = _mcap(tmp_path / "full.mcap", times, compression="lz4")
+    data = path.read_bytes()
+    at = 8  # cut where the recorder would have written DataEnd: every record before is whole
+    while data[at] != 0x0F:
+        at += 9 + struct.unpack_from("<Q", data, at + 1)[0]
+    killed = tmp_path / "killed.mcap"
+    killed.write_bytes(data[:at])
+    got = read_mcap_episode(killed, MCAP_MAPPING)["features"]["s"]
+    want = read_mcap_episode(path, MCAP_MAPPING)["features"]["s"]
+    np.testing.assert_array_equal(got, want)
+
+
+# -- deep JSON, bad metadata, corrupt compressed data: typed errors naming the file -------------
+
+DEEP = "[" * 100_000 + "]" * 100_000
+
+
+def test_deep_json_stats_is_a_store_error():
+    from tempsample_rs.stats import stats_from_json
+
+    with pytest.raises(StoreCorruptError, match="stats.json: JSON nested too deeply"):
+        stats_from_json(DEEP, SPEC, "store/stats.json")
+
+
+def test_deep_json_in_importer_metadata(tmp_path):
+    from tempsample_rs.errors import IngestError
+    from tempsample_rs.ingest.lerobot import LeRobotReader
+    from tempsample_rs.ingest.mcap import load_mapping
+    from tempsample_rs.ingest.rlds import RLDSReader
+    from test_ingest_rlds import make_rlds
+
+    (tmp_path / "lr" / "meta").mkdir(parents=True)
+    (tmp_path / "lr" / "meta" / "info.json").write_text(DEEP)
+    with pytest.raises(IngestError, match=r"info.json: JSON nested too deeply"):
+        LeRobotReader(tmp_path / "lr")
+    root = make_rlds(tmp_path / "rlds")
+    (root / "features.json").write_text(DEEP)
+    with pytest.raises(IngestError, match=r"features.json: JSON nested too deeply"):
+        RLDSReader(root)
+    (root / "dataset_info.json").write_bytes(b'{"name": "\xff"}')
+    with pytest.raises(IngestError, match=r"dataset_info.json: not UTF-8"):
+        RLDSReader(root)
+    (tmp_path / "map.json").write_text(DEEP)
+    with pytest.raises(IngestError, match=r"map.json: JSON nested too deeply"):
+        load_mapping(tmp_path / "map.json")
+
+
+def test_fifo_in_place_of_importer_files(tmp_path):
+    from test_ingest_rlds import make_rlds
+
+    root = make_rlds(tmp_path / "rlds")
+    (root / "features.json").unlink()
+    os.mkfifo(root / "features.json")
+    fifo = tmp_path / "x-train.tfrecord-00000-of-00001"
+    os.mkfifo(fifo)
+    out = run_child(  # a child: without the check, opening a FIFO blocks forever
+        """
+        from tempsample_rs.errors import IngestError
+        from tempsample_rs.ingest.rlds import RLDSReader
+        from tempsample_rs.ingest.tfrecord import read_records
+        errors = []
+        for call in (lambda: RLDSReader(sys.argv[1]), lambda: list(read_records(sys.argv[2]))):
+            try:
+                call()
+                errors.append(None)
+            except IngestError as e:
+                errors.append(str(e))
+        print(json.dumps({"errors": errors}))
+        """,
+        str(root),
+        str(fifo),
+        timeout=30,
+    )
+    rlds_error, tfrecord_error = out["errors"]
+    assert "features.json: is a FIFO" in rlds_error
+    assert "tfrecord-00000-of-00001: is a FIFO" in tfrecord_error
+
+
+def test_corrupt_gzip_tfrecord_is_a_tfrecord_error(tmp_path):
+    import gzip
+
+    from tempsample_rs.ingest.tfrecord import TFRecordError, read_records
+
+    data = bytearray(gzip.compress(b"hello world, the quick brown fox " * 300))
+    data[12] ^= 0xFF  # inside the first deflate block header: zlib.error, not BadGzipFile
+    p = tmp_path / "bad.tfrecord.gz"
+    p.write_bytes(bytes(data))
+    with pytest.raises(TFRecordError, match=r"bad.tfrecord.gz: record 0"):
+        list(read_records(p, verify_crc=False))
+
+
+def test_rlds_zlib_tensor_inflating_past_its_shape(tmp_path):
+    import zlib
+
+    from tempsample_rs.errors import IngestError
+    from tempsample_rs.ingest.rlds import RLDSReader
+    from test_ingest_rlds import FEATURES_JSON, example, feature, frame, scalar, tensor
+
+    spec = json.loads(json.dumps(FEATURES_JSON))
+    steps = spec["featuresDict"]["features"]["steps"]["sequence"]["feature"]["featuresDict"]
+    depth = tensor([2], "uint16")
+    depth["tensor"]["encoding"] = "zlib"
+    steps["features"] = {"depth": depth, "is_first": scalar("bool")}
+    root = tmp_path / "d"
+    root.mkdir()
+    (root / "features.json").write_text(json.dumps(spec))
+    bomb = zlib.compress(bytes(64 << 20), 9)  # 64 MiB of zeros for a 4-byte tensor
+    rec = example(
+        {"steps/depth": feature("bytes", [bomb]), "steps/is_first": feature("int64", [1])}
+    )
+    (root / "d-train.tfrecord-00000-of-00001").write_bytes(frame(rec))
+    with pytest.raises(IngestError, match=r"record 0.*depth.*inflates to more than the 4 bytes"):
+        list(RLDSReader(root).episodes())
+
+
+def test_lerobot_bad_metadata_and_flipped_parquet_bytes(tmp_path):
+    from tempsample_rs.errors import IngestError
+    from tempsample_rs.ingest.lerobot import LeRobotReader
+    from test_ingest_lerobot import EPISODES, make_lerobot
+
+    root = tmp_path / "lr"
+    make_lerobot(root, "v3.0", EPISODES)
+    info = json.loads((root / "meta" / "info.json").read_text())
+    bad = json.loads(json.dumps(info))
+    bad["features"]["observation.image"] = {"dtype": "video", "shape": 5}
+    (root / "meta" / "info.json").write_text(json.dumps(bad))
+    with pytest.raises(IngestError, match=r"lr: malformed input: TypeError"):
+        LeRobotReader(root)
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+    data = sorted((root / "data").rglob("*.parquet"))[0]
+    good = data.read_bytes()
+    rng = np.random.default_rng(0)
+    for at in rng.integers(0, len(good), 20):
+        flipped = bytearray(good)
+        flipped[at] ^= 0xFF
+        data.write_bytes(bytes(flipped))
+        try:
+            for _ in LeRobotReader(root).episodes():
+                pass
+        except IngestError:
+            pass  # any other exception fails the test
+    data.write_bytes(good)

@@ -39,6 +39,7 @@ import numpy as np
 
 from tempsample_rs.errors import IngestError
 from tempsample_rs.ingest.combine import SourceEpisode, add_common_arguments, run_cli
+from tempsample_rs.ingest.guard import guard_episodes, guard_init
 from tempsample_rs.jsonfile import open_regular, parse_json, read_json
 from tempsample_rs.store import DTYPES
 
@@ -197,6 +198,7 @@ class LeRobotReader:
 
     format = "lerobot"
 
+    @guard_init
     def __init__(
         self,
         root: Any,
@@ -436,6 +438,7 @@ class LeRobotReader:
         }
         return data, meta
 
+    @guard_episodes
     def episodes(self) -> Iterator[SourceEpisode]:
         """Yields the episodes in ``episode_index`` order (see the module docstring)."""
         cached: Optional[Tuple[Path, Dict[str, np.ndarray], Dict[str, np.ndarray]]] = None
@@ -444,6 +447,7 @@ class LeRobotReader:
             e = int(row["episode_index"])
             length = int(row["length"])
             path = self._data_path(row)
+            self.reading = path
             if cached is None or cached[0] != path:
                 cached = (path, *self._read_file(path))
             _, data, meta = cached

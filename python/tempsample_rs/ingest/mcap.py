@@ -415,6 +415,25 @@ def _stamp_ns(msg: Any) -> int:
 
 # -- one file -------------------------------------------------------------------------------------
 
+#: The latest time accepted (int64 nanoseconds: year 2262).
+MAX_TIME_NS = (1 << 63) - 1
+#: The most frames one file may resample to (about 6 days at 20 Hz): a time jump in a log
+#: must not lay out a clock of billions of ticks.
+MAX_EPISODE_FRAMES = 10_000_000
+
+
+def _check_gap(
+    path: str, topic: str, used: np.ndarray, start: int, gap_ns: float, max_gap: float
+) -> None:
+    gaps = np.diff(used)
+    if gaps.size and gaps.max() > gap_ns:
+        k = int(np.argmax(gaps))
+        raise IngestError(
+            f"{path}: topic {topic} has a gap of {gaps[k] / 1e9:.3f} s after "
+            f"t = {(int(used[k]) - start) / 1e9:.3f} s (log time {int(used[k])} ns); the "
+            f"bound is --max-gap {max_gap:g} s"
+        )
+
 
 def _meta_value(ref: Any, metadata: Dict[str, Dict[str, str]]) -> Optional[str]:
     if ref is None or isinstance(ref, str):
@@ -423,20 +442,27 @@ def _meta_value(ref: Any, metadata: Dict[str, Dict[str, str]]) -> Optional[str]:
     return metadata.get(name, {}).get(key)
 
 
-def _read_raw(path: str, topics: Sequence[str]) -> Tuple[Dict[str, Dict[str, str]], Dict, Dict]:
+def _read_raw(
+    path: str, topics: Sequence[str], verify_crc: bool = True
+) -> Tuple[Dict[str, Dict[str, str]], Dict, Dict]:
     """Metadata records, per-topic decoded messages with times, and the file's channels."""
     from mcap.reader import make_reader
 
     from tempsample_rs.ingest.mcap_limits import check_mcap_record_sizes
 
-    # Length fields are checked before the mcap reader allocates what they claim; a file cut
-    # short is left to the reader, whose EndOfFile the caller reports as truncated.
-    check_mcap_record_sizes(path, allow_truncated=True)
+    # Length fields are checked before the mcap reader allocates what they claim, compressed
+    # chunks are decompressed with a bound and CRCs are checked (unless verify_crc is off); a
+    # file cut short is left to the reader, whose EndOfFile the caller reports as truncated.
+    framing = check_mcap_record_sizes(path, allow_truncated=True, validate_crcs=verify_crc)
 
     metadata: Dict[str, Dict[str, str]] = {}
     msgs: Dict[str, List[Tuple[int, int, Any]]] = {t: [] for t in topics}
     channels: Dict[str, str] = {}
     with open(path, "rb") as f:
+        if not framing["footer"] and not framing["truncated_inside_record"]:
+            # A recorder killed between records leaves no Footer (so no summary): every
+            # record it wrote is whole, read them in order.
+            return _read_stream(f, topics, path, complete=False)
         reader = make_reader(f, decoder_factories=_decoder_factories())
         summary = reader.get_summary()
         if summary is None:
@@ -461,7 +487,12 @@ def _read_raw(path: str, topics: Sequence[str]) -> Tuple[Dict[str, Dict[str, str
     return metadata, msgs, channels
 
 
-def _read_stream(f: Any, topics: Sequence[str], path: str) -> Tuple[Dict, Dict, Dict]:
+def _read_stream(
+    f: Any, topics: Sequence[str], path: str, complete: bool = True
+) -> Tuple[Dict, Dict, Dict]:
+    """Reads records in file order. ``complete=False``: the file ends without a Footer at a
+    record boundary (checked by the caller), so the end of the file ends the reading."""
+    from mcap.exceptions import EndOfFile
     from mcap.records import Channel, Message, Metadata, Schema
     from mcap.stream_reader import StreamReader
 
@@ -471,7 +502,16 @@ def _read_stream(f: Any, topics: Sequence[str], path: str) -> Tuple[Dict, Dict, 
     decoders: Dict[int, Callable] = {}
     metadata: Dict[str, Dict[str, str]] = {}
     msgs: Dict[str, List[Tuple[int, int, Any]]] = {t: [] for t in topics}
-    for record in StreamReader(f, validate_crcs=True).records():
+    records = StreamReader(f, validate_crcs=True).records
+    while True:
+        try:
+            record = next(records)
+        except StopIteration:
+            break
+        except EndOfFile:
+            if complete:
+                raise
+            break
         if isinstance(record, Schema):
             schemas[record.id] = record
         elif isinstance(record, Channel):
@@ -510,6 +550,7 @@ def read_mcap_episode(
     hz: Optional[float] = None,
     max_gap: Optional[float] = None,
     task: Optional[str] = None,
+    verify_crc: bool = True,
 ) -> Dict[str, Any]:
     """Read one MCAP file into resampled feature arrays.
 
@@ -518,6 +559,8 @@ def read_mcap_episode(
         mapping: built-in mapping name, JSON mapping file, or mapping dict (default ``sim``).
         hz, max_gap: override the mapping's control clock (Hz) and gap bound (seconds).
         task: task name (overrides the mapping's ``task``).
+        verify_crc: check chunk and data-section CRCs (default). Off is unsafe: a flipped
+            bit then ingests silently as a wrong value.
 
     Returns:
         ``{"task", "instruction", "metadata", "timestamp" [T] float64 (s from the first tick),
@@ -533,12 +576,14 @@ def read_mcap_episode(
     if max_gap is not None:
         raw["max_gap"] = max_gap
     m = _parse_mapping(raw, "mapping")
-    return _read_episode(os.fspath(path), m, task)
+    return _read_episode(os.fspath(path), m, task, verify_crc)
 
 
-def _read_episode(path: str, m: _Mapping, task: Optional[str]) -> Dict[str, Any]:
+def _read_episode(
+    path: str, m: _Mapping, task: Optional[str], verify_crc: bool = True
+) -> Dict[str, Any]:
     try:
-        metadata, msgs, _channels = _read_raw(path, m.topics)
+        metadata, msgs, _channels = _read_raw(path, m.topics, verify_crc)
     except IngestError:
         raise
     except FileNotFoundError:
@@ -573,11 +618,17 @@ def _read_episode(path: str, m: _Mapping, task: Optional[str]) -> Dict[str, Any]
                 where = "header.stamp"
                 try:
                     if src.stamp == "log_time":
-                        times[i] = log_time
+                        stamp = log_time
                     elif src.stamp == "publish_time":
-                        times[i] = publish_time
+                        stamp = publish_time
                     else:
-                        times[i] = _stamp_ns(decoded)
+                        stamp = _stamp_ns(decoded)
+                    if not 0 <= stamp <= MAX_TIME_NS:
+                        raise IngestError(
+                            f"{path}: topic {src.topic}, message {i}: {src.stamp} time "
+                            f"{stamp} ns is outside [0, {MAX_TIME_NS}] (a corrupt clock?)"
+                        )
+                    times[i] = stamp
                     row: List[float] = []
                     for text, ops in src.fields:
                         where = text
@@ -608,21 +659,36 @@ def _read_episode(path: str, m: _Mapping, task: Optional[str]) -> Dict[str, Any]
             f"{start} ns, earliest last message at {end} ns)"
         )
     period = 1e9 / m.hz
-    n = int(math.floor((end - start) / period + 1e-6)) + 1
-    ticks = start + np.round(np.arange(n) * period).astype(np.int64)
     gap_ns = m.max_gap * 1e9
+    if math.isfinite(gap_ns):
+        # Before the clock is laid out: a time jump inside the span is a gap, named as one.
+        for _feat, src, times, _values in series:
+            lo = max(int(np.searchsorted(times, start, side="right")) - 1, 0)
+            hi = int(np.searchsorted(times, end, side="right"))
+            _check_gap(path, src.topic, times[lo:hi], start, gap_ns, m.max_gap)
+    n = int(math.floor((end - start) / period + 1e-6)) + 1
+    if n > MAX_EPISODE_FRAMES:
+        raise IngestError(
+            f"{path}: the mapped topics span {(end - start) / 1e9:.6g} s, {n} frames at "
+            f"{m.hz:g} Hz: more than the {MAX_EPISODE_FRAMES} frames an episode may hold "
+            "(a time jump in the log? bound it with --max-gap)"
+        )
+    ticks = start + np.round(np.arange(n) * period).astype(np.int64)
     pieces: Dict[str, List[np.ndarray]] = {f.name: [] for f in m.features}
     for feat, src, times, values in series:
         idx = np.searchsorted(times, ticks, side="right") - 1
         if math.isfinite(gap_ns):
-            used = times[idx[0] : idx[-1] + 1]
-            gaps = np.diff(used)
-            if gaps.size and gaps.max() > gap_ns:
-                k = int(np.argmax(gaps))
+            # How long each tick holds its message's value: the last message can sit far
+            # before the last tick (the next one falls after the clock ends).
+            held = ticks - times[idx]
+            k = int(np.argmax(held))
+            if held[k] > gap_ns:
                 raise IngestError(
-                    f"{path}: topic {src.topic} has a gap of {gaps[k] / 1e9:.3f} s after "
-                    f"t = {(used[k] - start) / 1e9:.3f} s (log time {int(used[k])} ns); the "
-                    f"bound is --max-gap {m.max_gap:g} s"
+                    f"{path}: topic {src.topic} has a gap: its message at t = "
+                    f"{(int(times[idx[k]]) - start) / 1e9:.3f} s (log time {int(times[idx[k]])} "
+                    f"ns) is held for {held[k] / 1e9:.3f} s, to the tick at "
+                    f"t = {(int(ticks[k]) - start) / 1e9:.3f} s; the bound is --max-gap "
+                    f"{m.max_gap:g} s"
                 )
         pieces[feat.name].append(values[idx])
     features: Dict[str, np.ndarray] = {}
@@ -700,6 +766,7 @@ def ingest_mcap(
     overwrite: bool = False,
     progress: bool = True,
     shard_bytes: Optional[int] = None,
+    verify_crc: bool = True,
 ) -> IngestSummary:
     """Convert MCAP files (one episode each) into a new store at ``out``.
 
@@ -732,7 +799,7 @@ def ingest_mcap(
     try:
         for path in tqdm(paths, desc="ingesting MCAP", unit="file", disable=not progress):
             try:
-                ep = _read_episode(path, m, task)
+                ep = _read_episode(path, m, task, verify_crc)
                 shapes = {k: list(v.shape[1:]) for k, v in ep["features"].items()}
                 for k, spec in schema.items():
                     if shapes[k] != spec["shape"]:
@@ -803,6 +870,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--task", default=None, help="task name for every file (overrides metadata)")
     p.add_argument("--strict", action="store_true", help="stop at the first unreadable file")
+    p.add_argument(
+        "--no-crc-check",
+        action="store_true",
+        help="skip the chunk and data-section CRC checks (UNSAFE: a flipped bit in a file "
+        "then ingests silently as a wrong value; only for files known to be intact)",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing store at --out")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
@@ -819,6 +892,7 @@ def _run(args: argparse.Namespace) -> int:
         strict=args.strict,
         overwrite=args.overwrite,
         progress=not args.quiet,
+        verify_crc=not args.no_crc_check,
     )
     print(summary.format())
     return 0

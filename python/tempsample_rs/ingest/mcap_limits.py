@@ -9,8 +9,13 @@ length itself, and inside records the ``u32``-prefixed strings and byte arrays, 
 them. :func:`check_mcap_record_sizes` walks the framing with seeks and small reads only,
 checks every such length against the bytes that are really there (and against
 ``max_record_bytes``), and raises :class:`McapSizeError` naming the file, the offset, the
-record and the claimed length. Records inside uncompressed chunks are walked too; inside
-compressed chunks only ``uncompressed_size`` can be checked without decompressing.
+record and the claimed length. Records inside chunks are walked too: a compressed chunk
+(``lz4``, ``zstd``) is decompressed with a bound, stopping at ``uncompressed_size + 1`` bytes,
+so a chunk that inflates past what it declares is refused before the excess is made.
+
+Integrity: with ``validate_crcs`` (the default) every chunk's ``uncompressed_crc`` and the
+DataEnd record's ``data_section_crc`` are checked (a zero CRC means "not computed", as the spec
+says); a mismatch raises :class:`McapCrcError`.
 
 Call it before handing a file to ``mcap.reader``::
 
@@ -19,8 +24,10 @@ Call it before handing a file to ``mcap.reader``::
 
 from __future__ import annotations
 
+import io
 import os
 import struct
+import zlib
 from pathlib import Path
 from typing import Any, Dict, Tuple, Union
 
@@ -30,6 +37,7 @@ from tempsample_rs.jsonfile import open_regular
 __all__ = [
     "DEFAULT_MAX_RECORD_BYTES",
     "MCAP_MAGIC",
+    "McapCrcError",
     "McapSizeError",
     "check_mcap_record_sizes",
 ]
@@ -83,15 +91,65 @@ class McapSizeError(IngestError):
     """An MCAP length field that claims more bytes than the file holds or the limit allows."""
 
 
+class McapCrcError(IngestError):
+    """An MCAP chunk or data section whose CRC-32 differs from the one the file records."""
+
+
+def _inflate(compression: bytes, data: bytes, size: int) -> bytes:
+    """Decompresses a chunk's records, producing at most ``size + 1`` bytes."""
+    if compression == b"lz4":
+        import lz4.frame
+
+        return lz4.frame.LZ4FrameDecompressor().decompress(data, max_length=size + 1)
+    if compression == b"zstd":
+        import zstandard
+
+        with zstandard.ZstdDecompressor().stream_reader(io.BytesIO(data)) as r:
+            out = bytearray()
+            while len(out) <= size:
+                piece = r.read(size + 1 - len(out))
+                if not piece:
+                    break
+                out += piece
+            return bytes(out)
+    raise ValueError(f"unsupported chunk compression {compression!r} (supported: lz4, zstd)")
+
+
+def _crc_of(f: Any, start: int, end: int) -> int:
+    crc = 0
+    f.seek(start)
+    left = end - start
+    while left > 0:
+        piece = f.read(min(left, 1 << 20))
+        if not piece:
+            break
+        crc = zlib.crc32(piece, crc)
+        left -= len(piece)
+    return crc
+
+
 class _Walker:
-    def __init__(self, path: Path, f: Any, size: int, limit: int, allow_truncated: bool) -> None:
+    def __init__(
+        self,
+        path: Path,
+        f: Any,
+        size: int,
+        limit: int,
+        allow_truncated: bool,
+        validate_crcs: bool = True,
+        base: int = 0,
+    ) -> None:
         self.path, self.f, self.size, self.limit = path, f, size, limit
         self.allow_truncated = allow_truncated
+        self.validate_crcs = validate_crcs
+        self.base = base  # where a decompressed chunk's records sit in the file (messages)
         self.records = 0
         self.chunks = 0
+        self.crcs_checked = 0
 
     def fail(self, offset: int, what: str) -> McapSizeError:
-        return McapSizeError(f"{self.path}: byte {offset}: {what}")
+        where = f"byte {offset}" if not self.base else f"chunk at byte {self.base}, offset {offset}"
+        return McapSizeError(f"{self.path}: {where}: {what}")
 
     def read(self, at: int, n: int, end: int, what: str) -> bytes:
         if at + n > end:
@@ -146,7 +204,7 @@ class _Walker:
     def chunk(self, start: int, end: int) -> None:
         self.chunks += 1
         head = self.read(start, 28, end, "Chunk header")
-        uncompressed = struct.unpack_from("<Q", head, 16)[0]
+        uncompressed, crc = struct.unpack_from("<QI", head, 16)
         if uncompressed > self.limit:
             raise self.fail(
                 start + 16,
@@ -168,7 +226,38 @@ class _Walker:
                     f"uncompressed Chunk holds {m} bytes of records but uncompressed_size "
                     f"says {uncompressed}",
                 )
+            if self.validate_crcs and crc:
+                self.check_crc(crc, _crc_of(self.f, at, at + m), f"Chunk at byte {start - 9}")
             self.walk(at, at + m, inside_chunk=True)
+            return
+        try:
+            records = _inflate(compression, self.read(at, m, end, "Chunk records"), uncompressed)
+        except ValueError as exc:
+            raise self.fail(at, f"Chunk: {exc}") from None
+        except Exception as exc:  # lz4 / zstandard raise their own error types
+            raise self.fail(at, f"Chunk: cannot decompress ({type(exc).__name__}: {exc})") from None
+        if len(records) != uncompressed:
+            more = "more than" if len(records) > uncompressed else "only"
+            raise self.fail(
+                at,
+                f"{compression.decode(errors='replace')} Chunk decompresses to {more} "
+                f"{len(records)} bytes, but uncompressed_size says {uncompressed}",
+            )
+        if self.validate_crcs and crc:
+            self.check_crc(crc, zlib.crc32(records), f"Chunk at byte {start - 9}")
+        inner = _Walker(
+            self.path, io.BytesIO(records), len(records), self.limit, False, False, base=start - 9
+        )
+        inner.walk(0, len(records), inside_chunk=True)
+        self.records += inner.records
+
+    def check_crc(self, want: int, got: int, what: str) -> None:
+        self.crcs_checked += 1
+        if want != got:
+            raise McapCrcError(
+                f"{self.path}: {what}: CRC-32 is {got:08x}, the file records {want:08x} "
+                "(corrupt data; --no-crc-check skips this check, unsafe)"
+            )
 
     def walk(self, start: int, end: int, inside_chunk: bool) -> Tuple[int, bool, bool]:
         """Walks records in ``[start, end)``; returns (position, saw footer, truncated)."""
@@ -202,6 +291,10 @@ class _Walker:
             else:
                 self.fields(opcode, body, body + length, f"{name} record at byte {at}")
             at = body + length
+            if opcode == 0x0F and not inside_chunk and self.validate_crcs and length >= 4:
+                (want,) = struct.unpack("<I", self.read(body, 4, body + length, "DataEnd"))
+                if want:
+                    self.check_crc(want, _crc_of(self.f, 0, body - 9), "data section")
             if opcode == 0x02 and not inside_chunk:
                 return at, True, False
         return at, False, False
@@ -212,6 +305,7 @@ def check_mcap_record_sizes(
     max_record_bytes: int = DEFAULT_MAX_RECORD_BYTES,
     *,
     allow_truncated: bool = False,
+    validate_crcs: bool = True,
 ) -> Dict[str, Any]:
     """Checks every length field of the MCAP file at ``path`` before anything reads it.
 
@@ -225,7 +319,9 @@ def check_mcap_record_sizes(
 
     Returns:
         ``{"records": int, "chunks": int, "bytes_checked": int, "footer": bool,
-        "truncated": bool}``.
+        "truncated": bool, "truncated_inside_record": bool, "crcs_checked": int}``
+        (``truncated`` without ``truncated_inside_record``: the file ends at a record boundary
+        without a Footer, as a recorder killed between writes leaves it).
 
     Raises:
         McapSizeError (an :class:`~tempsample_rs.IngestError`): a length that exceeds the
@@ -244,8 +340,9 @@ def check_mcap_record_sizes(
         magic = f.read(len(MCAP_MAGIC))
         if magic != MCAP_MAGIC:
             raise McapSizeError(f"{path}: byte 0: not an MCAP file (magic is {magic!r})")
-        w = _Walker(path, f, size, max_record_bytes, bool(allow_truncated))
+        w = _Walker(path, f, size, max_record_bytes, bool(allow_truncated), bool(validate_crcs))
         at, footer, truncated = w.walk(len(MCAP_MAGIC), size, inside_chunk=False)
+        cut = truncated
         if footer:
             f.seek(at)
             tail = f.read(len(MCAP_MAGIC))
@@ -275,4 +372,6 @@ def check_mcap_record_sizes(
         "bytes_checked": at,
         "footer": footer,
         "truncated": truncated,
+        "truncated_inside_record": cut,
+        "crcs_checked": w.crcs_checked,
     }

@@ -43,6 +43,7 @@ import numpy as np
 
 from tempsample_rs.errors import IngestError
 from tempsample_rs.ingest.combine import SourceEpisode, add_common_arguments, run_cli
+from tempsample_rs.ingest.guard import guard_episodes, guard_init
 from tempsample_rs.ingest.tfrecord import (
     ProtoError,
     RawFeature,
@@ -151,6 +152,7 @@ class RLDSReader:
 
     format = "rlds"
 
+    @guard_init
     def __init__(
         self,
         root: Any,
@@ -505,10 +507,12 @@ class RLDSReader:
                 return nonempty[0]
         return None
 
+    @guard_episodes
     def episodes(self) -> Iterator[SourceEpisode]:
         """Yields the episodes, shard by shard, record by record."""
         episode = 0
         for path, expected in self._files:
+            self.reading = path
             count = 0
             for data in read_records(path, verify_crc=self._verify_crc):
                 if self._max is not None and episode >= self._max:
@@ -591,5 +595,10 @@ def add_parser(subparsers: Any) -> None:
         default="instruction",
         help="one task per instruction (default) or per dataset",
     )
-    p.add_argument("--no-crc-check", action="store_true", help="skip TFRecord CRC checks")
+    p.add_argument(
+        "--no-crc-check",
+        action="store_true",
+        help="skip TFRecord CRC checks (UNSAFE: a flipped bit in a payload then ingests "
+        "silently as a wrong value; only for files known to be intact)",
+    )
     p.set_defaults(func=run)
