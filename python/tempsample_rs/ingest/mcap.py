@@ -894,5 +894,7 @@ def _run(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         verify_crc=not args.no_crc_check,
     )
-    print(summary.format())
+    from tempsample_rs.cli import cli_wording
+
+    print(cli_wording(summary.format(), args))  # skip reasons name Python keywords
     return 0
