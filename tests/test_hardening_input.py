@@ -13,6 +13,7 @@ import struct
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import numpy as np
@@ -452,3 +453,111 @@ def test_lerobot_bad_metadata_and_flipped_parquet_bytes(tmp_path):
         except IngestError:
             pass  # any other exception fails the test
     data.write_bytes(good)
+
+
+# -- remote stores: caps while streaming, a total deadline, file:// confinement, checksums -----
+
+
+class _Hostile:
+    """A loopback HTTP server: serves `root`, except `manifest.json` per `mode`:
+    "endless" (no Content-Length, bytes until the client stops), "trickle" (a byte every
+    0.1 s for at most 20 s), "deep" (deeply nested JSON)."""
+
+    def __init__(self, root: Path, mode: str) -> None:
+        import threading
+        from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+        class Handler(BaseHTTPRequestHandler):
+            def log_message(self, *args):
+                pass
+
+            def do_GET(self):
+                name = self.path.lstrip("/")
+                if name != "manifest.json" or mode == "none":
+                    path = root / name
+                    if not path.is_file():
+                        self.send_error(404)
+                        return
+                    data = path.read_bytes()
+                    self.send_response(200)
+                    self.send_header("Content-Length", str(len(data)))
+                    self.end_headers()
+                    self.wfile.write(data)
+                    return
+                self.send_response(200)
+                if mode == "deep":
+                    data = DEEP.encode()
+                    self.send_header("Content-Length", str(len(data)))
+                    self.end_headers()
+                    self.wfile.write(data)
+                    return
+                self.end_headers()
+                try:
+                    if mode == "endless":
+                        block = b" " * 65536
+                        for _ in range(1600):  # 100 MiB: far more than the cap
+                            self.wfile.write(block)
+                    else:
+                        for _ in range(200):
+                            self.wfile.write(b" ")
+                            self.wfile.flush()
+                            time.sleep(0.1)
+                except OSError:
+                    pass  # the client gave up, as it should
+                self.close_connection = True
+
+        self.httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.httpd.daemon_threads = True
+        self.url = f"http://127.0.0.1:{self.httpd.server_address[1]}"
+        self.thread = threading.Thread(target=self.httpd.serve_forever, args=(0.05,), daemon=True)
+        self.thread.start()
+
+    def close(self) -> None:
+        self.httpd.shutdown()
+        self.httpd.server_close()
+
+
+@pytest.mark.parametrize(
+    "mode, words",
+    [
+        ("endless", "manifest.json: larger than 1048576 bytes .stopped reading"),
+        ("trickle", "manifest.json: download failed.*too slow"),
+        ("deep", "manifest.json is nested too deeply"),
+    ],
+)
+def test_remote_manifest_capped_while_streaming(pristine, tmp_path, monkeypatch, mode, words):
+    import tempsample_rs.remote as remote
+    from tempsample_rs.errors import RemoteStoreError
+
+    monkeypatch.setattr(remote, "_MAX_SMALL_FILE", 1 << 20)
+    server = _Hostile(pristine, mode)
+    try:
+        t = time.monotonic()
+        with pytest.raises(RemoteStoreError, match=words):
+            Store.open(server.url, cache_dir=tmp_path / "cache", retries=0, timeout=0.5)
+        assert time.monotonic() - t < 15  # the trickle lasts 20 s: the deadline stopped it
+    finally:
+        server.close()
+
+
+def test_file_url_symlinks_out_of_the_store_are_refused(store, tmp_path):
+    from tempsample_rs.errors import RemoteStoreError
+
+    outside = tmp_path / "outside.bin"
+    table = store / "episodes.bin"
+    shutil.move(table, outside)
+    table.symlink_to(outside)
+    with pytest.raises(RemoteStoreError, match=r"episodes.bin.*outside the store"):
+        Store.open(f"file://{store}", cache_dir=tmp_path / "cache", retries=0)
+    table.unlink()
+    shutil.move(outside, table)
+    s = Store.open(f"file://{store}", cache_dir=tmp_path / "cache", retries=0)
+    assert s.num_frames == Store.open(store).num_frames
+
+
+def test_remote_signed_checksum_is_refused(store, tmp_path):
+    from tempsample_rs.errors import RemoteStoreError
+
+    _edit(store, lambda m: m["shards"][0].update(xxh3_64="+123456789abcdef"))
+    with pytest.raises(RemoteStoreError, match="not 16 hex digits"):
+        Store.open(f"file://{store}", cache_dir=tmp_path / "cache", retries=0)

@@ -43,6 +43,7 @@ from typing import IO, Any, Callable, Dict, Iterable, Iterator, List, Optional, 
 
 from tempsample_rs import _core
 from tempsample_rs.errors import InvalidArgumentError, RemoteStoreError
+from tempsample_rs.jsonfile import open_regular
 
 __all__ = [
     "CacheStats",
@@ -64,6 +65,22 @@ _CACHE_META = ".tempsample-cache"
 _LATEST_DIR = ".latest"
 _CHUNK = 1 << 20
 _MAX_SMALL_FILE = 256 << 20
+#: The slowest average rate (bytes/s) a download may keep after its first ``timeout`` seconds:
+#: a server trickling a byte before each read timeout hits this deadline instead of holding a
+#: fetch forever.
+MIN_DOWNLOAD_RATE = 64 << 10
+
+
+def _hex64(value: Any) -> int:
+    """A manifest checksum: exactly 16 hex digits (``int(s, 16)`` alone accepts a sign,
+    spaces and underscores)."""
+    if not (
+        isinstance(value, str)
+        and len(value) == 16
+        and all(c in "0123456789abcdefABCDEF" for c in value)
+    ):
+        raise ValueError(f"checksum {value!r} is not 16 hex digits")
+    return int(value, 16)
 
 
 def is_url(path: Any) -> bool:
@@ -133,11 +150,22 @@ class _FileTransport(_Transport):
         self.root = Path(urllib.parse.unquote(parsed.path))
 
     def open(self, name: str) -> Tuple[IO[bytes], Optional[int]]:
+        path = self.root / name
+        # The confinement of a local open: symlinks may not lead out of the store, and only
+        # regular files are read (a FIFO would block the open).
         try:
-            f = open(self.root / name, "rb")
+            inside = path.resolve().is_relative_to(self.root.resolve())
+        except (OSError, RuntimeError) as exc:  # RuntimeError: a symlink loop
+            raise _Fatal(f"cannot resolve {path}: {exc}") from None
+        if not inside:
+            raise _Fatal(f"{path} resolves to {path.resolve()}, outside the store directory")
+        try:
+            f = open_regular(path, RemoteStoreError)
         except FileNotFoundError:
             raise _NotFound("no such file") from None
         except PermissionError as exc:
+            raise _Fatal(str(exc)) from None
+        except RemoteStoreError as exc:
             raise _Fatal(str(exc)) from None
         return f, os.fstat(f.fileno()).st_size
 
@@ -266,7 +294,7 @@ class RemoteCache:
         self._meta = root / _CACHE_META
         self._files: List[str] = [s["file"] for s in manifest["shards"]]
         self._sizes: List[int] = [int(s["num_bytes"]) for s in manifest["shards"]]
-        self._hashes: List[int] = [int(s["xxh3_64"], 16) for s in manifest["shards"]]
+        self._hashes: List[int] = [_hex64(s["xxh3_64"]) for s in manifest["shards"]]
         self._core: Any = None  # set by the Store once the core has opened `root`
         self._reset_process_state()
         _LIVE.add(self)
@@ -608,20 +636,37 @@ class RemoteCache:
         )
 
     def _fetch_once(self, name: str, dest: Path, size: Optional[int]) -> int:
+        # Files without a manifest size (the manifest, sidecars) are capped while they stream.
+        cap = _MAX_SMALL_FILE if size is None else size
+        timeout = getattr(self._transport, "timeout", None)
+        t0 = time.monotonic()
         stream, length = self._transport.open(name)
         try:
             if length is not None and size is not None and length != size:
                 raise OSError(f"the server announces {length} bytes, the manifest {size}")
+            if length is not None and length > cap:
+                raise _Fatal(f"the server announces {length} bytes, more than the {cap} accepted")
             received = 0
+            # read1: one read of what has arrived, so the deadline is checked as bytes trickle
+            # in (read(n) on an HTTP response waits for all n bytes).
+            read = getattr(stream, "read1", stream.read)
             with open(dest, "wb") as f:
                 while True:
-                    chunk = stream.read(_CHUNK)
+                    chunk = read(_CHUNK)
                     if not chunk:
                         break
                     f.write(chunk)
                     received += len(chunk)
-                    if size is not None and received > size:
+                    if received > cap:
+                        if size is None:
+                            raise _Fatal(f"larger than {cap} bytes (stopped reading there)")
                         break
+                    elapsed = time.monotonic() - t0
+                    if timeout is not None and elapsed > timeout + received / MIN_DOWNLOAD_RATE:
+                        raise OSError(
+                            f"too slow: {received} bytes in {elapsed:.1f} s (after its first "
+                            f"{timeout:g} s a download must average {MIN_DOWNLOAD_RATE} B/s)"
+                        )
                 f.flush()
                 os.fsync(f.fileno())
             if length is not None and received < length:
@@ -658,7 +703,7 @@ def _fetch_file(
     dest.parent.mkdir(parents=True, exist_ok=True)
     tmp = dest.with_name(f".{dest.name}.{os.getpid()}-{threading.get_ident()}.part")
     size = None if entry is None else int(entry["num_bytes"])
-    check = None if entry is None else _xxh3_check(int(entry["xxh3_64"], 16))
+    check = None if entry is None else _xxh3_check(_hex64(entry["xxh3_64"]))
     try:
         cache._fetch_with_retries(name, tmp, size, check, optional=optional)
         if not tmp.exists():
@@ -734,8 +779,12 @@ def open_cache(
         if manifest.get("stats"):
             small.append((manifest["stats"]["file"], manifest["stats"]))
         for s in manifest["shards"]:
-            int(s["num_bytes"]), int(s["xxh3_64"], 16), str(s["file"])
-    except (ValueError, KeyError, TypeError) as exc:
+            int(s["num_bytes"]), _hex64(s["xxh3_64"]), str(s["file"])
+        for _name, entry in small:
+            _hex64(entry["xxh3_64"])
+    except RecursionError:
+        raise RemoteStoreError(f"{url}: manifest.json is nested too deeply to parse") from None
+    except (ValueError, KeyError, TypeError, AttributeError) as exc:
         raise RemoteStoreError(
             f"{url}: manifest.json is not a tempsample store manifest ({exc})"
         ) from None
@@ -771,7 +820,7 @@ def _open_cached(
         info = json.loads(pointer.read_text())
         root = base / str(info["store_id"])
         manifest = json.loads((root / "manifest.json").read_bytes())
-    except (OSError, ValueError, KeyError, TypeError) as exc:
+    except (OSError, ValueError, KeyError, TypeError, RecursionError) as exc:
         raise RemoteStoreError(
             f"{url}: no usable cached copy under {base} to open without the network ({exc}); "
             "open the store once online first"
