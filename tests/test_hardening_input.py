@@ -561,3 +561,97 @@ def test_remote_signed_checksum_is_refused(store, tmp_path):
     _edit(store, lambda m: m["shards"][0].update(xxh3_64="+123456789abcdef"))
     with pytest.raises(RemoteStoreError, match="not 16 hex digits"):
         Store.open(f"file://{store}", cache_dir=tmp_path / "cache", retries=0)
+
+
+# -- RLDS: the shard set, --strict, instruction keys, empty episodes ----------------------------
+
+
+def _rlds(tmp_path, **kw):
+    from test_ingest_rlds import make_rlds
+
+    return make_rlds(tmp_path / "d", **kw)
+
+
+def test_rlds_missing_extra_and_duplicated_shards(tmp_path):
+    from tempsample_rs.errors import IngestError
+    from tempsample_rs.ingest.rlds import RLDSReader
+
+    root = _rlds(tmp_path)
+    s0, s1 = (root / f"bridge-train.tfrecord-0000{i}-of-00002" for i in (0, 1))
+    moved = tmp_path / "s1"
+    shutil.move(s1, moved)
+    with pytest.raises(IngestError, match=r"split 'train'.*missing shard\(s\) 1 of 2"):
+        RLDSReader(root)
+    reader = RLDSReader(root, allow_partial=True)
+    assert len(list(reader.episodes())) == 3
+    assert "missing shard(s) 1 of 2" in reader.metadata["partial"][0]
+    shutil.move(moved, s1)
+    shutil.copy(s1, root / "bridge-train.tfrecord-00002-of-00002")
+    with pytest.raises(IngestError, match=r"extra shard\(s\) 2 beyond 2"):
+        RLDSReader(root)
+    (root / "bridge-train.tfrecord-00002-of-00002").unlink()
+    shutil.copy(s0, root / "bridge-train.tfrecord-00000-of-00002.gz")
+    with pytest.raises(IngestError, match=r"duplicated shard\(s\): shard 0"):
+        RLDSReader(root)
+    (root / "bridge-train.tfrecord-00000-of-00002.gz").unlink()
+    info = json.loads((root / "dataset_info.json").read_text())
+    info["splits"][0]["shardLengths"].append("2")
+    (root / "dataset_info.json").write_text(json.dumps(info))
+    with pytest.raises(IngestError, match=r"dataset_info.json lists 3 shard lengths"):
+        RLDSReader(root)
+
+
+def test_rlds_strict_refuses_unknown_feature_types(tmp_path):
+    from tempsample_rs.errors import IngestError
+    from tempsample_rs.ingest.rlds import RLDSReader
+    from test_ingest_rlds import FEATURES_JSON
+
+    root = _rlds(tmp_path)
+    spec = json.loads(json.dumps(FEATURES_JSON))
+    steps = spec["featuresDict"]["features"]["steps"]["sequence"]["feature"]["featuresDict"]
+    steps["features"]["depth"] = {
+        "pythonClassName": "x.Tensor",
+        "tensor": {"shape": {"dimensions": ["2"]}, "dtype": "uint16", "encoding": "png16"},
+    }
+    steps["features"]["pointcloud"] = {"pythonClassName": "x.PointCloud", "pointCloud": {}}
+    (root / "features.json").write_text(json.dumps(spec))
+    reader = RLDSReader(root)
+    assert "png16" in reader.skipped["depth"] and "not supported" in reader.skipped["pointcloud"]
+    with pytest.raises(IngestError, match=r"strict: .*depth: tensor encoding 'png16'.*pointcloud"):
+        RLDSReader(root, strict=True)
+
+
+def test_rlds_instruction_keys_tried_in_order(tmp_path):
+    from tempsample_rs.ingest.rlds import RLDSReader
+    from test_ingest_rlds import EPISODES, FEATURES_JSON, TEXT, feature
+
+    spec = json.loads(json.dumps(FEATURES_JSON))
+    steps = spec["featuresDict"]["features"]["steps"]["sequence"]["feature"]["featuresDict"]
+    steps["features"]["language_instruction_2"] = TEXT
+    override = {"steps/language_instruction_2": feature("bytes", [b"  open the door \n"])}
+    root = _rlds(tmp_path, override=override)
+    (root / "features.json").write_text(json.dumps(spec))
+    reader = RLDSReader(root)
+    tasks = [ep.task for ep in reader.episodes()]
+    # Episode 3 has an empty language_instruction: its text is in language_instruction_2.
+    assert tasks[3] == "open the door"
+    assert tasks[0] == "put carrot in pot"
+    used = reader.metadata["instruction_keys_used"]
+    assert used == {"language_instruction": len(EPISODES) - 1, "language_instruction_2": 1}
+
+
+def test_rlds_zero_step_episode_is_skipped_and_counted(tmp_path):
+    from tempsample_rs.ingest import combine
+    from tempsample_rs.ingest.rlds import RLDSReader
+    from test_ingest_rlds import encode_episode, frame
+
+    root = _rlds(tmp_path)
+    shard = root / "bridge-train.tfrecord-00001-of-00002"
+    shard.write_bytes(shard.read_bytes() + frame(encode_episode(9, 0, "nothing")))
+    info = json.loads((root / "dataset_info.json").read_text())
+    info["splits"][0]["shardLengths"][1] = "3"
+    (root / "dataset_info.json").write_text(json.dumps(info))
+    report = combine.ingest_sources([RLDSReader(root)], tmp_path / "out", progress=False)
+    assert report.num_episodes == 5
+    assert "1 skipped (source episodes 5)" in report.summary()
+    assert report.sources[0]["metadata"]["empty_episodes_skipped"] == [5]

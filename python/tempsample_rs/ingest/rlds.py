@@ -16,19 +16,28 @@ Everything is read without TensorFlow (:mod:`tempsample_rs.ingest.tfrecord`).
   int64_list -> int64, ``is_*`` -> bool, shape = values per step).
 - Steps per episode: ``len(steps/is_first)`` (or ``is_last``, or the first declared feature);
   every feature must hold exactly ``T * prod(shape)`` values.
-- Task: the episode's language instruction (first non-empty value of
-  ``steps/language_instruction``, ``steps/observation/natural_language_instruction``, ... or
-  ``--instruction-key``); episodes without one get ``--task`` (default: the dataset name).
-  ``--task-from dataset`` makes the whole dataset one task.
-- Checks: TFRecord CRCs and framing, the protobuf wire format, per-shard record counts
-  against ``dataset_info.json``, and every feature's length and value range. Errors are
+- Task: the episode's language instruction: the keys of :data:`INSTRUCTION_KEYS` the schema
+  has (``steps/language_instruction``, ``steps/observation/natural_language_instruction``,
+  ..., ``steps/language_instruction_2``) are tried in that order, per episode, and the first
+  non-empty value is used, with leading and trailing whitespace stripped (``" pick up "`` and
+  ``"pick up"`` are one task); ``sources.json`` counts which key each episode's came from
+  (``instruction_keys_used``). ``--instruction-key`` names the one key to read. Episodes
+  without one get ``--task`` (default: the dataset name). ``--task-from dataset`` makes the
+  whole dataset one task.
+- Episodes with 0 steps are skipped and counted in the report.
+- Checks: TFRecord CRCs and framing, the protobuf wire format, the set of shard files of the
+  split against their ``-of-NNNNN`` names and ``dataset_info.json`` (a missing, extra or
+  duplicated shard is refused; ``--allow-partial`` reads what is there and says what is
+  not), per-shard record counts against ``dataset_info.json``, and every feature's length and
+  value range. ``--strict`` also refuses step features it would skip for an unknown type,
+  dtype or encoding. Errors are
   :class:`~tempsample_rs.IngestError` naming the file, the record (episode) and the field.
 
 Example::
 
     tempsample ingest rlds /data/openx/bridge/0.1.0 --out stores/bridge
     tempsample ingest rlds bridge=/data/bridge/0.1.0 fractal=/data/fractal/0.1.0 \\
-        --features action.world_vector --out stores/mix
+        --features common --out stores/mix
 """
 
 from __future__ import annotations
@@ -36,6 +45,7 @@ from __future__ import annotations
 import argparse
 import math
 import re
+import sys
 from pathlib import Path
 from typing import Any, Dict, Iterator, List, Optional, Tuple
 
@@ -120,6 +130,54 @@ def _walk(node: Any, path: List[str], in_steps: bool, out: List[Tuple[str, bool,
         out.append(("/".join(path), in_steps, node))
 
 
+def _shard_set_problems(
+    files: List[Tuple[Optional[int], Optional[int], Path]], lengths: Optional[List[int]]
+) -> List[str]:
+    """What is wrong with one split's shard files: ``(shard, of, path)`` from the names
+    (``None`` for a name without ``-NNNNN-of-NNNNN``) against each other and against
+    ``dataset_info.json``'s ``shardLengths``."""
+    problems: List[str] = []
+    totals = {of for _, of, _ in files if of is not None}
+    if len(totals) > 1:
+        problems.append(f"names disagree on the shard count ({sorted(totals)})")
+    expected = len(lengths) if lengths is not None else (totals.pop() if len(totals) == 1 else None)
+    if lengths is not None and totals and len(lengths) not in totals:
+        problems.append(
+            f"names say -of-{sorted(totals)[0]:05d}, dataset_info.json lists {len(lengths)} "
+            "shard lengths"
+        )
+    by_shard: Dict[int, List[Path]] = {}
+    for shard, _, p in files:
+        by_shard.setdefault(shard or 0, []).append(p)
+    dupes = [
+        f"shard {k}: {', '.join(p.name for p in v)}"
+        for k, v in sorted(by_shard.items())
+        if len(v) > 1
+    ]
+    if dupes:
+        problems.append("duplicated shard(s): " + "; ".join(dupes))
+    if expected is not None:
+        missing = [k for k in range(expected) if k not in by_shard]
+        extra = [k for k in by_shard if k >= expected]
+        if missing:
+            problems.append(f"missing shard(s) {_ranges(missing)} of {expected}")
+        if extra:
+            problems.append(f"extra shard(s) {_ranges(sorted(extra))} beyond {expected}")
+    return problems
+
+
+def _ranges(values: List[int]) -> str:
+    """``[0, 1, 2, 5]`` -> ``"0-2, 5"`` (the first 10 runs)."""
+    runs: List[List[int]] = []
+    for v in values:
+        if runs and v == runs[-1][1] + 1:
+            runs[-1][1] = v
+        else:
+            runs.append([v, v])
+    text = ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in runs[:10])
+    return text + (", ..." if len(runs) > 10 else "")
+
+
 def _dims(spec: Dict[str, Any]) -> Optional[List[int]]:
     shape = spec.get("shape") or {}
     dims = shape.get("dimensions", []) if isinstance(shape, dict) else shape
@@ -145,7 +203,13 @@ class RLDSReader:
             instruction; default: the first of :data:`INSTRUCTION_KEYS` present.
         task_from: ``"instruction"`` (each instruction is a task) or ``"dataset"`` (one task).
         max_episodes: Read only the first N episodes.
-        verify_crc: Check TFRecord CRCs (default true).
+        verify_crc: Check TFRecord CRCs (default true). Off is unsafe: a flipped bit in a
+            payload then ingests silently as a wrong value.
+        strict: Refuse step features of a type, dtype or encoding this reader does not
+            import (default: skip them, listed in ``skipped`` and in the ingest report).
+        allow_partial: Read a split whose shard files do not match ``dataset_info.json`` and
+            their ``-of-NNNNN`` names (missing, extra or duplicated shards); the mismatch is
+            printed and recorded in ``metadata["partial"]``. Default: refuse it.
 
     Attributes are those of :class:`~tempsample_rs.ingest.combine.SourceReader`.
     """
@@ -164,6 +228,8 @@ class RLDSReader:
         task_from: str = "instruction",
         max_episodes: Optional[int] = None,
         verify_crc: bool = True,
+        strict: bool = False,
+        allow_partial: bool = False,
     ) -> None:
         self.path = Path(root)
         if not self.path.is_dir():
@@ -177,15 +243,35 @@ class RLDSReader:
         self._task_from = task_from
         self._verify_crc = verify_crc
         self._max = max_episodes
+        self._allow_partial = allow_partial
+        self.partial: List[str] = []
         self._files = self._find_files(split)
         self.skipped: Dict[str, str] = {}
         features_path = self.path / "features.json"
         self._leaves: List[_Leaf] = []
         self._instruction_key = instruction_key
+        self._unsupported: List[str] = []
+        self._text_keys: List[str] = []
         if features_path.exists():
             self._schema_from_features_json(features_path)
         else:
             self._schema_from_first_record()
+        # Instruction keys tried in order: the given one, else each known key the schema has.
+        self._keys: List[str] = (
+            [instruction_key]
+            if instruction_key is not None
+            else [k for k in INSTRUCTION_KEYS if k in self._text_keys]
+        )
+        self._instruction_key = self._keys[0] if self._keys else None
+        for key in self._keys:
+            if key.replace("/", ".") in self.skipped:
+                self.skipped[key.replace("/", ".")] = "text feature (used as the task)"
+        if strict and self._unsupported:
+            raise IngestError(
+                f"{features_path}: strict: step feature(s) this reader cannot import: "
+                + "; ".join(f"{n}: {self.skipped[n]}" for n in self._unsupported)
+                + " (without --strict they are skipped and listed in the report)"
+            )
         if not self._leaves:
             raise IngestError(
                 f"{self.path}: no numeric step features to import "
@@ -208,7 +294,10 @@ class RLDSReader:
             "split": self._split,
             "files": [p.name for p, _ in self._files],
             "instruction_key": self._instruction_key,
+            "instruction_keys_used": {},
             "instruction_varies_episodes": 0,
+            "empty_episodes_skipped": [],
+            "partial": list(self.partial) or None,
         }
 
     # -- discovery -------------------------------------------------------------------------
@@ -224,7 +313,7 @@ class RLDSReader:
         return out
 
     def _find_files(self, split: Optional[str]) -> List[Tuple[Path, Optional[int]]]:
-        found: Dict[str, List[Tuple[int, Path]]] = {}
+        found: Dict[str, List[Tuple[Optional[int], Optional[int], Path]]] = {}
         for p in sorted(self.path.iterdir()):
             m = _FILE_RE.match(p.name)
             if not m or not p.is_file():
@@ -234,7 +323,9 @@ class RLDSReader:
                     f"{p}: ArrayRecord shards are not supported (TFRecord only); re-export "
                     "the dataset with file_format='tfrecord'"
                 )
-            found.setdefault(m["split"], []).append((int(m["shard"] or 0), p))
+            shard = int(m["shard"]) if m["shard"] is not None else None
+            of = int(m["num"]) if m["num"] is not None else None
+            found.setdefault(m["split"], []).append((shard, of, p))
         if not found:
             raise IngestError(
                 f"{self.path}: no TFRecord shards (*-<split>.tfrecord-NNNNN-of-NNNNN) found"
@@ -257,7 +348,20 @@ class RLDSReader:
         out: List[Tuple[Path, Optional[int]]] = []
         for s in splits:
             shard_lengths = lengths.get(s)
-            for shard, p in sorted(found[s]):
+            problems = _shard_set_problems(found[s], shard_lengths)
+            if problems and not self._allow_partial:
+                raise IngestError(
+                    f"{self.path}: split {s!r}: the shard files do not match "
+                    f"{'dataset_info.json and ' if shard_lengths is not None else ''}their "
+                    f"-of-NNNNN names: {'; '.join(problems)} (pass --allow-partial to read "
+                    "the shards that are there)"
+                )
+            if problems:
+                for msg in problems:
+                    self.partial.append(f"split {s!r}: {msg}")
+                    print(f"WARNING: {self.path}: split {s!r} is partial: {msg}", file=sys.stderr)
+            for shard, _of, p in sorted(found[s], key=lambda x: (x[0] or 0, x[2].name)):
+                shard = shard or 0
                 n = None
                 if shard_lengths is not None and shard < len(shard_lengths):
                     n = shard_lengths[shard]
@@ -303,20 +407,18 @@ class RLDSReader:
                     self.skipped[name] = "string tensor"
                 elif dtype not in _NUMERIC:
                     self.skipped[name] = f"dtype {dtype!r} is not numeric"
+                    self._unsupported.append(name)
                 elif dims is None:
                     self.skipped[name] = f"shape {spec.get('shape')} is not fixed"
                 elif encoding not in ("none", "bytes", "zlib"):
                     self.skipped[name] = f"tensor encoding {encoding!r} is not supported"
+                    self._unsupported.append(name)
                 else:
                     self._leaves.append(_Leaf(rel, dtype, dims, encoding))
                 continue
             self.skipped[name] = f"{cls} feature: not supported"
-        if self._instruction_key is None:
-            self._instruction_key = next((k for k in INSTRUCTION_KEYS if k in texts), None)
-        if self._instruction_key is not None:
-            name = self._instruction_key.replace("/", ".")
-            if name in self.skipped:
-                self.skipped[name] = "text feature (used as the task)"
+            self._unsupported.append(name)
+        self._text_keys = texts
 
     def _schema_from_first_record(self) -> None:
         path = self._files[0][0]
@@ -351,8 +453,7 @@ class RLDSReader:
                 dtype = "bool"
             self._leaves.append(_Leaf(rel, dtype, [] if per_step == 1 else [per_step]))
         self.skipped.setdefault("(schema)", "no features.json: inferred from the first record")
-        if self._instruction_key is None:
-            self._instruction_key = next((k for k in INSTRUCTION_KEYS if k in texts), None)
+        self._text_keys = texts
 
     # -- records ---------------------------------------------------------------------------
 
@@ -474,19 +575,22 @@ class RLDSReader:
         return out.reshape((t, *leaf.shape))
 
     def _instruction(self, record: Record, steps: Dict[str, Any], where: str) -> Optional[str]:
-        key = self._instruction_key
-        candidates: List[Any] = []
-        if key is not None:
+        """The first non-empty instruction (whitespace stripped) under the keys tried in
+        order (DROID-style episodes keep theirs in ``language_instruction_2``); the key used
+        is counted in ``metadata["instruction_keys_used"]``."""
+        candidates: List[Tuple[str, Any]] = []
+        keys = self._keys
+        for key in keys:
             if key in steps:
-                candidates.append(steps[key])
+                candidates.append((key, steps[key]))
             elif key in record.features:
-                candidates.append(record.features[key])
-        else:
+                candidates.append((key, record.features[key]))
+        if not keys:
             for k in _EPISODE_INSTRUCTION_KEYS:
                 if k in record.features:
-                    candidates.append(record.features[k])
+                    candidates.append((k, record.features[k]))
                     break
-        for raw in candidates:
+        for key, raw in candidates:
             items = raw if isinstance(raw, list) else [raw]
             texts: List[bytes] = []
             for f in items:
@@ -504,6 +608,8 @@ class RLDSReader:
             if nonempty:
                 if len(set(nonempty)) > 1:
                     self.metadata["instruction_varies_episodes"] += 1
+                used = self.metadata["instruction_keys_used"]
+                used[key] = used.get(key, 0) + 1
                 return nonempty[0]
         return None
 
@@ -522,7 +628,15 @@ class RLDSReader:
                 steps = self._step_features(record)
                 t = self._num_steps(record, steps, path, count, episode)
                 if t <= 0:
-                    raise IngestError(f"{where}: episode has no steps")
+                    # Nothing to sample from: skipped and counted, not a reason to fail.
+                    empty = self.metadata["empty_episodes_skipped"]
+                    empty.append(episode)
+                    self.skipped["(episodes with 0 steps)"] = (
+                        f"{len(empty)} skipped (source episodes {_ranges(empty)})"
+                    )
+                    count += 1
+                    episode += 1
+                    continue
                 arrays = {}
                 for leaf in self._leaves:
                     if leaf.key not in steps:
@@ -564,6 +678,8 @@ def open_reader(path: str, name: Optional[str], args: argparse.Namespace) -> RLD
         task_from=getattr(args, "task_from", None) or "instruction",
         max_episodes=getattr(args, "max_episodes", None),
         verify_crc=not getattr(args, "no_crc_check", False),
+        strict=bool(getattr(args, "strict", False)),
+        allow_partial=bool(getattr(args, "allow_partial", False)),
     )
 
 
@@ -587,13 +703,27 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument(
         "--instruction-key",
         default=None,
-        help="step key of the language instruction (default: " + ", ".join(INSTRUCTION_KEYS) + ")",
+        help="step key of the language instruction (default: the first non-empty of "
+        + ", ".join(INSTRUCTION_KEYS)
+        + ", tried in this order; whitespace is stripped)",
     )
     p.add_argument(
         "--task-from",
         choices=["instruction", "dataset"],
         default="instruction",
         help="one task per instruction (default) or per dataset",
+    )
+    p.add_argument(
+        "--strict",
+        action="store_true",
+        help="refuse step features of a type, dtype or encoding that would be skipped "
+        "(default: skip them and list them in the report)",
+    )
+    p.add_argument(
+        "--allow-partial",
+        action="store_true",
+        help="read a split with missing, extra or duplicated shard files (default: refuse "
+        "it); what is missing is printed and kept in sources.json",
     )
     p.add_argument(
         "--no-crc-check",
