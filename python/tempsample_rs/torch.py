@@ -19,15 +19,23 @@ import hashlib
 import json
 import math
 import os
+import struct
 import warnings
 from pathlib import Path
-from typing import Any, Dict, Iterator, List, Mapping, Optional, Sequence, Union
+from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Sequence, Union
 
 import numpy as np
 import torch
 from torch.utils.data import IterableDataset, Sampler, get_worker_info
 
-from tempsample_rs._core import IndexSampler, Schedule, ShardLocal, TaskMixture, rank_slice
+from tempsample_rs._core import (
+    BatchCore,
+    IndexSampler,
+    Schedule,
+    ShardLocal,
+    TaskMixture,
+    rank_slice,
+)
 from tempsample_rs.errors import InvalidArgumentError, ResumeStateError
 from tempsample_rs.mixtures import task_sizes
 from tempsample_rs.stats import normalizer_for_store
@@ -41,6 +49,7 @@ __all__ = [
     "resolve_mixture",
     "save_state",
     "load_state",
+    "transform_seed",
 ]
 
 #: Version of the dicts returned by ``state_dict()``.
@@ -50,6 +59,13 @@ STATE_VERSION = 1
 DEFAULT_SEGMENTS = 1000
 
 MixtureLike = Union[TaskMixture, Schedule, str, float, int]
+
+#: torch dtype of each numpy dtype name a batch holds.
+_TORCH_DTYPES = {
+    name: torch.from_numpy(np.empty(0, name)).dtype
+    for name in ("float16", "float32", "float64", "int8", "int16", "int32", "int64", "uint8")
+    + ("uint16", "uint32", "uint64", "bool")
+}
 
 
 def resolve_mixture(mixture: MixtureLike, sizes: np.ndarray) -> TaskMixture:
@@ -66,6 +82,29 @@ def resolve_mixture(mixture: MixtureLike, sizes: np.ndarray) -> TaskMixture:
         "mixture must be a TaskMixture, a Schedule, a temperature or a spec like 'cosine:1:5', "
         f"got {type(mixture).__name__}"
     )
+
+
+def transform_seed(seed: int, step: int, rank: int) -> int:
+    """The seed of the ``torch.Generator`` a dataset's ``transform`` gets for batch ``step`` of
+    rank ``rank``: a hash of the three (63 bits), the same on every machine and worker."""
+    key = struct.pack("<QQQ", int(seed) % 2**64, int(step) % 2**64, int(rank) % 2**64)
+    digest = hashlib.blake2b(key, digest_size=8, person=b"tempsample-xfm").digest()
+    return int.from_bytes(digest, "little") >> 1
+
+
+def _image_size(size: Any) -> Optional[tuple]:
+    if size is None:
+        return None
+    try:
+        h, w = size
+    except (TypeError, ValueError):
+        raise InvalidArgumentError(f"image_size must be (height, width), got {size!r}") from None
+    for v in (h, w):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+            raise InvalidArgumentError(
+                f"image_size must be two integers >= 1 (height, width), got {size!r}"
+            )
+    return (int(h), int(w))
 
 
 def _rank_and_world(rank: Optional[int], world_size: Optional[int]) -> tuple[int, int]:
@@ -177,6 +216,21 @@ class TemperatureSampledDataset(IterableDataset):
             configuration: a state saved with other locality settings is refused. Warns
             (``UserWarning``) when the store's ``cache_bytes`` is below
             ``sampler.working_set_bytes(store)``. See ``docs/remote.md``.
+        image_layout: Image features (``"dtype": "image"``, stored ``[H, W, C]``) come out as
+            uint8 ``[B, C, H, W]`` (``[B, T, C, H, W]`` with deltas), torchvision's layout,
+            with the default ``"chw"``; ``"hwc"`` keeps the stored layout.
+        image_size: ``(h, w)`` to resize image features to after decoding, in the Rust core
+            (GIL released, on the gather threads): antialiased bilinear, the triangle filter
+            widened by the scale factor when shrinking, as Pillow's ``BILINEAR`` (equal to
+            Pillow where it filters the width first, else within 1 per pixel; torchvision's
+            ``antialias=True`` bilinear agrees within 1). ``None`` keeps the stored size.
+        transform: ``transform(batch, generator) -> batch``, called on every batch (a dict of
+            tensors, images decoded) where the batch is made: inside the DataLoader worker,
+            or in the main process with ``num_workers=0``. ``generator`` is a
+            ``torch.Generator`` seeded from (seed, step, rank), and torch's global RNG is
+            seeded the same way for the call (restored after it), so augmentations drawing
+            from either (e.g. torchvision ``transforms.v2``) repeat exactly: for any number of
+            workers and after a resume. Not part of the resume configuration.
 
     Each batch is a dict of tensors: the features (and windows), ``*_is_pad``, ``index``,
     ``episode_index``, ``frame_index``, ``task_index`` (int64 ``[B]``) and ``step`` (0-d).
@@ -200,6 +254,9 @@ class TemperatureSampledDataset(IterableDataset):
         normalize: Any = None,
         prefetch_batches: Optional[int] = None,
         locality: Optional[ShardLocal] = None,
+        image_layout: str = "chw",
+        image_size: Optional[Sequence[int]] = None,
+        transform: Optional[Callable[..., Mapping[str, torch.Tensor]]] = None,
     ) -> None:
         super().__init__()
         if locality is not None and not isinstance(locality, ShardLocal):
@@ -262,13 +319,23 @@ class TemperatureSampledDataset(IterableDataset):
             )
             self._warn_if_cache_too_small()
         self._normalizer = normalizer_for_store(self.store, normalize, self.features)
+        if image_layout not in ("chw", "hwc"):
+            raise InvalidArgumentError(f"image_layout must be 'chw' or 'hwc', got {image_layout!r}")
+        self.image_layout = image_layout
+        self.image_size = _image_size(image_size)
+        if transform is not None and not callable(transform):
+            raise InvalidArgumentError(
+                f"transform must be a callable (batch, generator) -> batch, got {transform!r}"
+            )
+        self.transform = transform
         self._config["normalize"] = (
             None if self._normalizer is None else self._normalizer.describe()
         )
         self._start_step = 0
         self._next_step = 0
         self._worker_resume: Optional[Dict[str, int]] = None
-        self._layout: Optional[Any] = None
+        self._core: Optional[BatchCore] = None
+        self._layout: List[Any] = []
 
     def _warn_if_cache_too_small(self) -> None:
         cache = self.store.cache_bytes
@@ -315,55 +382,115 @@ class TemperatureSampledDataset(IterableDataset):
     ) -> Dict[str, np.ndarray]:
         """Batch ``step`` of this rank as numpy arrays (random access; no iterator state).
         ``out``: arrays from an earlier batch to fill in place (see ``Store.gather``)."""
-        drawn = self.sample_indices(step)
-        threads = self.gather_threads
-        if threads is None and get_worker_info() is not None:
-            threads = 1  # workers already run in parallel; don't oversubscribe the cores
-        batch = self.store.gather(
-            drawn["index"],
-            deltas=self.deltas,
-            features=self.features,
-            episode_index=drawn["episode_index"],
-            threads=threads,
-            out=out,
-        )
+        threads = self._threads()
+        if out is None and not self.store.is_remote:
+            # One core call: sample the rank's slice and gather it into one fresh buffer.
+            batch = dict(self._batch_core().batch(step, threads))
+        else:
+            drawn = self.sample_indices(step)
+            batch = self.store.gather(
+                drawn["index"],
+                deltas=self.deltas,
+                features=self.features,
+                episode_index=drawn["episode_index"],
+                threads=threads,
+                out=out,
+            )
         if self._normalizer is not None:
             batch = self._normalizer.normalize(batch, inplace=True)
         return batch
 
+    def _threads(self) -> Optional[int]:
+        if self.gather_threads is None and get_worker_info() is not None:
+            return 1  # workers already run in parallel; don't oversubscribe the cores
+        return self.gather_threads
+
+    def _batch_core(self) -> BatchCore:
+        """The core object that samples and gathers a batch in one call (built on first use,
+        so that each DataLoader worker builds its own after fork or unpickling)."""
+        if self._core is None:
+            names = self.store._select(self.features)
+            windows = self.store._windows(self.deltas, names, self.features is not None)
+            requests = [(n, windows[n].tolist() if n in windows else None) for n in names]
+            specs = self.store.features
+            images = [n for n in names if specs[n].get("dtype") == "image"]
+            self._core = BatchCore(
+                self.store._core,
+                self.sampler,
+                self.batch_size,
+                self.world_size,
+                self.rank,
+                requests,
+                images,
+                self.image_layout,
+                self.image_size,
+            )
+            self._layout = [
+                (key, np.dtype(dtype), tuple(shape), off, n, _TORCH_DTYPES[dtype])
+                for key, dtype, shape, off, n in self._core.layout
+            ]
+        return self._core
+
+    def _fill(self, step: int, raw: np.ndarray) -> None:
+        """Samples and gathers batch ``step`` into the batch buffer ``raw``."""
+        core, threads = self._batch_core(), self._threads()
+        remote = self.store._remote
+        if remote is None:
+            core.fill(step, raw, threads)
+            return
+        core.fill(step, raw, threads, gather=False)
+        key, dtype, shape, off, n, _ = next(s for s in self._layout if s[0] == "index")
+        index = raw[off : off + n].view(dtype)
+        with remote.acquire(self.store._shards_of(index)):
+            core.gather_into(raw, threads)
+
     def _batch_tensors(self, step: int) -> Dict[str, torch.Tensor]:
         """The batch as tensors. In a DataLoader worker they are views of one storage, so the
         worker ships one shared-memory segment per batch instead of one per array. In the main
-        process that layout only costs time (40-80 us a batch of 256 windows: the storage, the
-        views and the checks of `out`), so the arrays are wrapped as they are."""
+        process that layout only costs time (40-80 us a batch of 256 windows: the storage and
+        the views), so the batch's arrays (views of one core buffer) are wrapped as they are."""
         if get_worker_info() is None:
             return {k: torch.from_numpy(v) for k, v in self.batch_arrays(step).items()}
-        if self._layout is None:
-            arrays = self.batch_arrays(step)
-            layout, offset = [], 0
-            for key, a in arrays.items():
-                offset = -(-offset // 64) * 64
-                torch_dtype = torch.from_numpy(np.empty(0, a.dtype)).dtype
-                layout.append((key, a.dtype, a.shape, offset, a.nbytes, torch_dtype))
-                offset += a.nbytes
-            self._layout = (layout, offset)
-            return {k: torch.from_numpy(v) for k, v in arrays.items()}
-        layout, total = self._layout
-        storage = torch.empty(total, dtype=torch.uint8)
+        core = self._batch_core()
+        storage = torch.empty(core.nbytes, dtype=torch.uint8)
         raw = storage.numpy()
-        out = {
+        self._fill(step, raw)
+        batch: Dict[str, torch.Tensor] = {}
+        if self._normalizer is None:
+            for key, _, shape, off, n, torch_dtype in self._layout:
+                batch[key] = storage[off : off + n].view(torch_dtype).view(shape)
+            return batch
+        arrays = {
             key: raw[off : off + n].view(dtype).reshape(shape)
-            for key, dtype, shape, off, n, _ in layout
+            for key, dtype, shape, off, n, _ in self._layout
         }
-        arrays = self.batch_arrays(step, out=out)
-        batch = {}
-        for key, _, shape, off, n, torch_dtype in layout:
-            if arrays.get(key) is out[key]:
+        views = dict(arrays)
+        arrays = self._normalizer.normalize(arrays, inplace=True)
+        for key, _, shape, off, n, torch_dtype in self._layout:
+            if arrays.get(key) is views[key]:
                 batch[key] = storage[off : off + n].view(torch_dtype).view(shape)
         for key, value in arrays.items():
             if key not in batch:  # replaced after the gather (e.g. normalised): its own storage
                 batch[key] = torch.from_numpy(value)
         return batch
+
+    def _transformed(self, batch: Dict[str, torch.Tensor], step: int) -> Dict[str, torch.Tensor]:
+        seed = transform_seed(self.seed, step, self.rank)
+        generator = torch.Generator().manual_seed(seed)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            out = self.transform(batch, generator)  # type: ignore[misc]
+        if not isinstance(out, Mapping):
+            raise InvalidArgumentError(
+                f"transform must return the batch (a dict of tensors), got {type(out).__name__}"
+            )
+        return dict(out)
+
+    def __getstate__(self) -> Dict[str, Any]:
+        # The core batch object holds raw store handles; a spawned worker builds its own.
+        state = dict(self.__dict__)
+        state["_core"] = None
+        return state
 
     def _prefetch_shards(self, step: int) -> List[int]:
         """Shards batch ``step`` of this rank reads (windows stay inside their episode, so
@@ -383,6 +510,8 @@ class TemperatureSampledDataset(IterableDataset):
                 self.store.prefetch_shards(self._prefetch_shards(steps[queued]))
                 queued += 1
             batch = self._batch_tensors(step)
+            if self.transform is not None:
+                batch = self._transformed(batch, step)
             batch["step"] = torch.tensor(step, dtype=torch.int64)
             # Set before yielding: once the consumer holds batch `step`, it has step + 1.
             self._next_step = step + 1

@@ -60,6 +60,8 @@ __all__ = [
     "SourceEpisode",
     "SourceReader",
     "add_common_arguments",
+    "add_parallel_arguments",
+    "parse_slice",
     "dataset_sizes",
     "ingest_sources",
     "mixture_over_sources",
@@ -369,6 +371,10 @@ def ingest_sources(
                     "metadata": dict(reader.metadata),
                 }
             )
+            # A unit of a parallel ingest (tempsample_rs.ingest.parts): assemble joins the
+            # units of one source back into one row.
+            if getattr(reader, "unit", None) is not None:
+                source_rows[-1]["unit"] = dict(reader.unit)
         num_episodes, num_frames = writer.num_episodes, writer.num_frames
     from tempsample_rs.store import Store
 
@@ -635,6 +641,55 @@ def add_common_arguments(p: argparse.ArgumentParser, fmt: str) -> None:
     p.add_argument("--no-fsync", action="store_true", help="skip fsync (scratch data only)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
+    add_parallel_arguments(p)
+
+
+def add_parallel_arguments(p: argparse.ArgumentParser) -> None:
+    """``--workers`` and the options of a parallel ingest (tempsample_rs.ingest.parts)."""
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        metavar="N",
+        help="ingest the sources' units (TFRecord, data or MCAP files) into parts with N "
+        "processes, then assemble them; the store is the same for every N",
+    )
+    p.add_argument(
+        "--unit-mib",
+        type=float,
+        default=64,
+        help="with --workers: least source MiB per unit (consecutive files are grouped)",
+    )
+    p.add_argument(
+        "--parts-dir",
+        default=None,
+        help="with --workers: where the parts go (default: <out>.parts); a rerun resumes there",
+    )
+    p.add_argument(
+        "--keep-parts", action="store_true", help="with --workers: keep the parts afterwards"
+    )
+    p.add_argument(
+        "--slice",
+        default=None,
+        metavar="I/N",
+        help="job arrays: ingest only units k with k %% N == I into --parts-dir (shared "
+        "storage) and stop; run 'tempsample assemble --parts-dir DIR --out OUT' once every "
+        "slice is done",
+    )
+
+
+def parse_slice(spec: Optional[str]) -> Optional[Tuple[int, int]]:
+    """``"I/N"`` (``--slice``) as ``(I, N)``."""
+    if spec is None:
+        return None
+    i, sep, n = spec.partition("/")
+    try:
+        out = (int(i), int(n))
+    except ValueError:
+        out = (-1, 0)
+    if not sep or out[1] < 1 or not 0 <= out[0] < out[1]:
+        raise IngestError(f"--slice {spec!r}: expected I/N with 0 <= I < N, e.g. 0/8")
+    return out
 
 
 def _split_source(spec: str) -> Tuple[Optional[str], str]:
@@ -680,9 +735,7 @@ def run_cli(
         features: Union[None, str, List[str]] = args.features
     else:
         features = [f.strip() for f in args.features.split(",") if f.strip()]
-    report = ingest_sources(
-        readers,
-        args.out,
+    options: Dict[str, Any] = dict(
         features=features,
         namespace=not args.no_namespace,
         shard_bytes=int(args.shard_mib) << 20,
@@ -691,6 +744,24 @@ def run_cli(
         fsync=not args.no_fsync,
         progress=not args.no_progress,
     )
+    unit_slice = parse_slice(getattr(args, "slice", None))
+    if getattr(args, "workers", None) is not None or unit_slice is not None:
+        from tempsample_rs.ingest.parts import ingest_parallel
+
+        report = ingest_parallel(
+            readers,
+            args.out,
+            workers=args.workers or 1,
+            unit_bytes=max(1, int(args.unit_mib * 2**20)),
+            parts_dir=args.parts_dir,
+            keep_parts=args.keep_parts,
+            unit_slice=unit_slice,
+            **options,
+        )
+        if report is None:  # one slice of a job array: no store yet
+            return 0
+    else:
+        report = ingest_sources(readers, args.out, **options)
     if args.json:
         print(
             json.dumps(
