@@ -28,7 +28,9 @@ pub fn store_error(e: StoreError) -> PyErr {
         | StoreError::SizeMismatch { .. }
         | StoreError::BadShardHeader { .. }
         | StoreError::BadEpisodeTable { .. }
-        | StoreError::ChecksumMismatch { .. } => "StoreCorruptError",
+        | StoreError::ChecksumMismatch { .. }
+        | StoreError::NotRegularFile { .. }
+        | StoreError::TooLarge { .. } => "StoreCorruptError",
         StoreError::InvalidSchema { .. } | StoreError::Schema { .. } => "SchemaError",
         StoreError::UnknownFeature { .. } => "UnknownFeatureError",
         StoreError::IndexOutOfRange { .. } => "GatherIndexError",
@@ -407,7 +409,9 @@ impl StoreCore {
     ) -> PyResult<Bound<'py, PyBytes>> {
         let store = &*self.inner;
         let f = store.feature_index(feature).map_err(store_error)?;
-        let bytes = py.detach(|| store.read_encoded(f, index)).map_err(store_error)?;
+        let bytes = py
+            .detach(|| store.read_encoded(f, index))
+            .map_err(store_error)?;
         Ok(PyBytes::new(py, &bytes))
     }
 

@@ -33,7 +33,7 @@ pub use manifest::{
 pub use reader::{Advice, Store};
 pub use safetensors::MAX_HEADER_BYTES;
 pub use stats::{
-    f16_to_f64, image_stats_frames, stats_shape, Moments, StatsAccumulator,
+    f16_to_f64, image_stats_frames, stats_shape, Moments, StatsAccumulator, MAX_STATS_BYTES,
     MAX_TASK_STATS_ELEMENTS, STATS_FILE, STATS_FORMAT, STATS_VERSION,
 };
 pub use table::Episode;
