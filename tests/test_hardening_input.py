@@ -655,3 +655,53 @@ def test_rlds_zero_step_episode_is_skipped_and_counted(tmp_path):
     assert report.num_episodes == 5
     assert "1 skipped (source episodes 5)" in report.summary()
     assert report.sources[0]["metadata"]["empty_episodes_skipped"] == [5]
+
+
+# -- ingest crash safety: sidecars inside the commit, a refused overwrite deletes nothing --------
+
+
+def test_ingest_sidecars_are_written_before_the_manifest(tmp_path, monkeypatch):
+    from tempsample_rs import store as store_mod
+    from tempsample_rs.ingest import combine
+    from tempsample_rs.ingest.rlds import RLDSReader
+
+    root = _rlds(tmp_path)
+    out = tmp_path / "out"
+    seen = {}
+    real_commit = store_mod.StoreWriter.commit
+
+    def commit(self):
+        seen["sidecars"] = [(out / n).exists() for n in ("sources.json", "source_episodes.npy")]
+        seen["manifest"] = (out / "manifest.json").exists()
+        return real_commit(self)
+
+    monkeypatch.setattr(store_mod.StoreWriter, "commit", commit)
+    combine.ingest_sources([RLDSReader(root)], out, progress=False)
+    assert seen == {"sidecars": [True, True], "manifest": False}
+    assert combine.read_sources(out)["datasets"] == ["bridge"]
+
+    # A kill before the manifest leaves shards and sidecars but no store; --overwrite
+    # replaces that leftover (the writer knows the sidecars as its own).
+    (out / "manifest.json").unlink()
+    with pytest.raises(StoreCorruptError):
+        Store.open(out)
+    monkeypatch.setattr(store_mod.StoreWriter, "commit", real_commit)
+    report = combine.ingest_sources([RLDSReader(root)], out, progress=False, overwrite=True)
+    assert report.num_episodes == 5 and Store.open(out).num_episodes == 5
+
+
+def test_refused_overwrite_deletes_nothing(tmp_path):
+    from tempsample_rs.errors import StoreExistsError
+    from tempsample_rs.ingest import combine
+    from tempsample_rs.ingest.rlds import RLDSReader
+
+    root = _rlds(tmp_path)
+    out = tmp_path / "out"
+    combine.ingest_sources([RLDSReader(root)], out, progress=False)
+    (out / "notes.txt").write_text("not the store's")
+    before = sorted(p.name for p in out.iterdir())
+    with pytest.raises(StoreExistsError, match="notes.txt"):
+        combine.ingest_sources([RLDSReader(root)], out, progress=False, overwrite=True)
+    assert sorted(p.name for p in out.iterdir()) == before
+    assert combine.read_sources(out)["datasets"] == ["bridge"]
+    assert Store.open(out).num_episodes == 5

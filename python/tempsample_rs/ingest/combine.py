@@ -72,6 +72,8 @@ __all__ = [
 SOURCES_FILE = "sources.json"
 #: Sidecar ``int64 [num_episodes, 2]``: (source number, episode index within the source).
 SOURCE_EPISODES_FILE = "source_episodes.npy"
+#: The sidecar files, written before the manifest (inside the store's commit).
+SIDECAR_NAMES = (SOURCES_FILE, SOURCE_EPISODES_FILE)
 _SIDECAR_FORMAT = "tempsample-sources"
 _SIDECAR_VERSION = 1
 
@@ -300,19 +302,15 @@ def ingest_sources(
             print(msg, file=sys.stderr)
 
     schema = _resolve_features(readers, features)
-    if overwrite and (Path(out) / "manifest.json").exists():
-        # The store writer refuses directories with files it does not know; our sidecars
-        # belong to the store being replaced.
-        for side in (SOURCES_FILE, SOURCE_EPISODES_FILE):
-            for p in (Path(out) / side, Path(out) / (side + ".tmp")):
-                if p.exists():
-                    p.unlink()
+    # With overwrite, the old store's sidecars are removed by the writer itself, once it has
+    # checked the whole directory: a refused overwrite deletes nothing.
     tqdm = _tqdm(progress)
     source_rows: List[Dict[str, Any]] = []
     episode_sources: List[Tuple[int, int]] = []
     task_source: Dict[str, int] = {}
     source_tasks: List[set] = [set() for _ in readers]
     instructions: Dict[str, str] = {}
+    task_order: Dict[str, int] = {}  # the writer numbers tasks in order of first appearance
     with StoreWriter(
         out,
         schema,
@@ -347,6 +345,7 @@ def ingest_sources(
                     elif instruction is not None:
                         instructions[task] = instruction
                     writer.add_episode(task, data, instruction=instruction)
+                    task_order.setdefault(task, len(task_order))
                     episode_sources.append((si, int(ep.source_index)))
                     bar.update(1)
             finally:
@@ -370,27 +369,40 @@ def ingest_sources(
                 }
             )
         num_episodes, num_frames = writer.num_episodes, writer.num_frames
+        task_index = task_order
+        task_dataset = [0] * len(task_index)
+        for task, si in task_source.items():
+            task_dataset[task_index[task]] = si
+        for si, row in enumerate(source_rows):
+            row["tasks"] = sorted(task_index[t] for t in source_tasks[si])
+        sidecar = {
+            "format": _SIDECAR_FORMAT,
+            "version": _SIDECAR_VERSION,
+            "namespaced": bool(namespace),
+            "datasets": names,
+            "task_dataset": task_dataset,
+            "sources": source_rows,
+        }
+        # The sidecars go in before the writer commits (the manifest comes last), so a store
+        # that opens always has them: a crash before the manifest leaves no store at all.
+        sides = [Path(out) / SOURCES_FILE, Path(out) / SOURCE_EPISODES_FILE]
+        try:
+            _write_atomic(sides[0], json.dumps(sidecar, indent=2).encode(), fsync)
+            arr = np.asarray(episode_sources, dtype=np.int64).reshape(-1, 2)
+            _write_atomic(sides[1], _npy_bytes(arr), fsync)
+            writer.commit()
+        except BaseException:
+            for side in sides:
+                for p in (side, side.with_name(side.name + ".tmp")):
+                    p.unlink(missing_ok=True)
+            raise
     from tempsample_rs.store import Store
 
     store = Store.open(out)
-    task_index = {n: i for i, n in enumerate(store.task_names)}
-    task_dataset = [0] * store.num_tasks
-    for task, si in task_source.items():
-        task_dataset[task_index[task]] = si
-    for si, row in enumerate(source_rows):
-        row["tasks"] = sorted(task_index[t] for t in source_tasks[si])
-    sidecar = {
-        "format": _SIDECAR_FORMAT,
-        "version": _SIDECAR_VERSION,
-        "namespaced": bool(namespace),
-        "datasets": names,
-        "task_dataset": task_dataset,
-        "sources": source_rows,
-    }
-    _write_atomic(Path(out) / SOURCES_FILE, json.dumps(sidecar, indent=2).encode(), fsync)
-    arr = np.asarray(episode_sources, dtype=np.int64).reshape(-1, 2)
-    buf = _npy_bytes(arr)
-    _write_atomic(Path(out) / SOURCE_EPISODES_FILE, buf, fsync)
+    if list(store.task_names) != sorted(task_index, key=task_index.__getitem__):
+        raise IngestError(  # pragma: no cover - the writer numbers tasks as counted here
+            f"{out}: the store's task order differs from the one sources.json was written for"
+        )
     return IngestReport(
         path=Path(out),
         num_episodes=num_episodes,

@@ -83,18 +83,29 @@ pub struct StoreWriter {
 }
 
 /// Files a writer may leave in its directory; anything else means the path is not ours.
+/// Files an importer writes beside the manifest (before it, inside the commit): a writer
+/// replacing a store with `overwrite` removes them with the rest, after checking that the
+/// directory holds nothing else.
+const SIDECAR_FILES: [&str; 4] = [
+    "sources.json",
+    "sources.json.tmp",
+    "source_episodes.npy",
+    "source_episodes.npy.tmp",
+];
+
 fn is_store_file(name: &str) -> bool {
-    matches!(
-        name,
-        MANIFEST_FILE
-            | "manifest.json.tmp"
-            | EPISODES_FILE
-            | "episodes.bin.tmp"
-            | STATS_FILE
-            | "stats.json.tmp"
-            | LOCK_FILE
-            | SHARDS_DIR
-    )
+    SIDECAR_FILES.contains(&name)
+        || matches!(
+            name,
+            MANIFEST_FILE
+                | "manifest.json.tmp"
+                | EPISODES_FILE
+                | "episodes.bin.tmp"
+                | STATS_FILE
+                | "stats.json.tmp"
+                | LOCK_FILE
+                | SHARDS_DIR
+        )
 }
 
 fn is_shard_file(name: &str) -> bool {
