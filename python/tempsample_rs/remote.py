@@ -43,6 +43,7 @@ import urllib3
 
 from tempsample_rs import _core
 from tempsample_rs.errors import InvalidArgumentError, RemoteStoreError
+from tempsample_rs.jsonfile import open_regular
 
 __all__ = [
     "CacheStats",
@@ -64,6 +65,22 @@ _CACHE_META = ".tempsample-cache"
 _LATEST_DIR = ".latest"
 _CHUNK = 1 << 20
 _MAX_SMALL_FILE = 256 << 20
+#: The slowest average rate (bytes/s) a download may keep after its first ``timeout`` seconds:
+#: a server trickling a byte before each read timeout hits this deadline instead of holding a
+#: fetch forever.
+MIN_DOWNLOAD_RATE = 64 << 10
+
+
+def _hex64(value: Any) -> int:
+    """A manifest checksum: exactly 16 hex digits (``int(s, 16)`` alone accepts a sign,
+    spaces and underscores)."""
+    if not (
+        isinstance(value, str)
+        and len(value) == 16
+        and all(c in "0123456789abcdefABCDEF" for c in value)
+    ):
+        raise ValueError(f"checksum {value!r} is not 16 hex digits")
+    return int(value, 16)
 
 
 def is_url(path: Any) -> bool:
@@ -93,6 +110,10 @@ class _NotFound(Exception):
 
 class _Fatal(Exception):
     """A failure that retrying cannot fix (permissions)."""
+
+
+class _TooSlow(OSError):
+    """A download slower than ``MIN_DOWNLOAD_RATE`` after its first ``timeout`` seconds."""
 
 
 class _Short(OSError):
@@ -205,11 +226,22 @@ class _FileTransport(_Transport):
         self.root = Path(urllib.parse.unquote(parsed.path))
 
     def open(self, name: str, offset: int = 0) -> Tuple[IO[bytes], Optional[int], int]:
+        path = self.root / name
+        # The confinement of a local open: symlinks may not lead out of the store, and only
+        # regular files are read (a FIFO would block the open).
         try:
-            f = open(self.root / name, "rb")
+            inside = path.resolve().is_relative_to(self.root.resolve())
+        except (OSError, RuntimeError) as exc:  # RuntimeError: a symlink loop
+            raise _Fatal(f"cannot resolve {path}: {exc}") from None
+        if not inside:
+            raise _Fatal(f"{path} resolves to {path.resolve()}, outside the store directory")
+        try:
+            f = open_regular(path, RemoteStoreError)
         except FileNotFoundError:
             raise _NotFound("no such file") from None
         except PermissionError as exc:
+            raise _Fatal(str(exc)) from None
+        except RemoteStoreError as exc:
             raise _Fatal(str(exc)) from None
         size = os.fstat(f.fileno()).st_size
         offset = min(offset, size)
@@ -348,7 +380,7 @@ class RemoteCache:
         self._meta = root / _CACHE_META
         self._files: List[str] = [s["file"] for s in manifest["shards"]]
         self._sizes: List[int] = [int(s["num_bytes"]) for s in manifest["shards"]]
-        self._hashes: List[int] = [int(s["xxh3_64"], 16) for s in manifest["shards"]]
+        self._hashes: List[int] = [_hex64(s["xxh3_64"]) for s in manifest["shards"]]
         self._core: Any = None  # set by the Store once the core has opened `root`
         self._reset_process_state()
         _LIVE.add(self)
@@ -703,17 +735,24 @@ class RemoteCache:
         """One request for ``name`` into ``dest``, asking for the bytes from ``have`` on (a
         partial download kept from the previous attempt); returns the bytes ``dest`` holds.
         A server that ignores the range sends everything and ``dest`` starts over."""
+        # Files without a manifest size (the manifest, sidecars) are capped while they stream.
+        cap = _MAX_SMALL_FILE if size is None else size
+        timeout = getattr(self._transport, "timeout", None)
+        t0 = time.monotonic()
         stream, length, served = self._transport.open(name, have)
         try:
             total = None if length is None else served + length
             if total is not None and size is not None and total != size:
                 raise OSError(f"the server announces {total} bytes, the manifest {size}")
+            if total is not None and total > cap:
+                raise _Fatal(f"the server announces {total} bytes, more than the {cap} accepted")
             received = served
             with open(dest, "r+b" if served and dest.exists() else "wb") as f:
                 f.seek(served)
                 f.truncate()
                 # read1 hands over what has arrived, so a body cut short keeps its bytes
-                # (urllib3's read(n) discards a partial buffer when the connection drops).
+                # (urllib3's read(n) discards a partial buffer when the connection drops) and
+                # the download deadline is checked as bytes trickle in.
                 read = getattr(stream, "read1", None) or stream.read
                 try:
                     while True:
@@ -724,8 +763,18 @@ class RemoteCache:
                         received += len(chunk)
                         with self._mu:
                             self._stats.bytes_received += len(chunk)
-                        if size is not None and received > size:
+                        if received > cap:
+                            if size is None:
+                                raise _Fatal(f"larger than {cap} bytes (stopped reading there)")
                             break
+                        elapsed = time.monotonic() - t0
+                        if timeout is not None and elapsed > timeout + received / MIN_DOWNLOAD_RATE:
+                            raise _TooSlow(
+                                f"too slow: {received} bytes in {elapsed:.1f} s (after its first "
+                                f"{timeout:g} s a download must average {MIN_DOWNLOAD_RATE} B/s)"
+                            )
+                except _TooSlow:
+                    raise
                 except (OSError, http.client.HTTPException, urllib3.exceptions.HTTPError) as exc:
                     f.flush()
                     raise _Short(
@@ -768,7 +817,7 @@ def _fetch_file(
     dest.parent.mkdir(parents=True, exist_ok=True)
     tmp = dest.with_name(f".{dest.name}.{os.getpid()}-{threading.get_ident()}.part")
     size = None if entry is None else int(entry["num_bytes"])
-    check = None if entry is None else _xxh3_check(int(entry["xxh3_64"], 16))
+    check = None if entry is None else _xxh3_check(_hex64(entry["xxh3_64"]))
     try:
         cache._fetch_with_retries(name, tmp, size, check, optional=optional)
         if not tmp.exists():
@@ -844,8 +893,12 @@ def open_cache(
         if manifest.get("stats"):
             small.append((manifest["stats"]["file"], manifest["stats"]))
         for s in manifest["shards"]:
-            int(s["num_bytes"]), int(s["xxh3_64"], 16), str(s["file"])
-    except (ValueError, KeyError, TypeError) as exc:
+            int(s["num_bytes"]), _hex64(s["xxh3_64"]), str(s["file"])
+        for _name, entry in small:
+            _hex64(entry["xxh3_64"])
+    except RecursionError:
+        raise RemoteStoreError(f"{url}: manifest.json is nested too deeply to parse") from None
+    except (ValueError, KeyError, TypeError, AttributeError) as exc:
         raise RemoteStoreError(
             f"{url}: manifest.json is not a tempsample store manifest ({exc})"
         ) from None
@@ -881,7 +934,7 @@ def _open_cached(
         info = json.loads(pointer.read_text())
         root = base / str(info["store_id"])
         manifest = json.loads((root / "manifest.json").read_bytes())
-    except (OSError, ValueError, KeyError, TypeError) as exc:
+    except (OSError, ValueError, KeyError, TypeError, RecursionError) as exc:
         raise RemoteStoreError(
             f"{url}: no usable cached copy under {base} to open without the network ({exc}); "
             "open the store once online first"

@@ -28,7 +28,9 @@ pub fn store_error(e: StoreError) -> PyErr {
         | StoreError::SizeMismatch { .. }
         | StoreError::BadShardHeader { .. }
         | StoreError::BadEpisodeTable { .. }
-        | StoreError::ChecksumMismatch { .. } => "StoreCorruptError",
+        | StoreError::ChecksumMismatch { .. }
+        | StoreError::NotRegularFile { .. }
+        | StoreError::TooLarge { .. } => "StoreCorruptError",
         StoreError::InvalidSchema { .. } | StoreError::Schema { .. } => "SchemaError",
         StoreError::UnknownFeature { .. } => "UnknownFeatureError",
         StoreError::IndexOutOfRange { .. } => "GatherIndexError",
