@@ -369,6 +369,11 @@ def _merge_sidecars(
                     a, b = merged["metadata"].get(k), row["metadata"].get(k)
                     if isinstance(a, list) or isinstance(b, list):
                         merged["metadata"][k] = list(a or []) + list(b or [])
+                    elif isinstance(a, dict) or isinstance(b, dict):  # counts by name
+                        both = dict(a or {})
+                        for name, n in (b or {}).items():
+                            both[name] = both.get(name, 0) + n
+                        merged["metadata"][k] = both
                     else:
                         merged["metadata"][k] = (a or 0) + (b or 0)
                 if unit.get("numbering") == "local":

@@ -718,7 +718,11 @@ class RLDSReader:
             "count": int(count),
             "keys": [files[i][0].name for i in items],
             "numbering": "source" if known else "local",
-            "additive": ["instruction_varies_episodes"],
+            "additive": [
+                "instruction_varies_episodes",
+                "instruction_keys_used",
+                "empty_episodes_skipped",
+            ],
         }
         return out
 
