@@ -12,7 +12,7 @@ Sections:
   ``ingest_sources`` (the baseline), ``ingest_parallel`` with 1 worker (parts + assemble, in
   this process) and with 2 workers. Frames/s and MB/s (of TFRecord input) and the ratio to
   the baseline. The goal is >= 1.7x with 2 workers on 2 cores. The CRC32C implementation in
-  use is printed: without ``google-crc32c`` the numpy CRC is the largest cost.
+  use is printed.
 * assemble: ``assemble_stores`` of N one-episode parts (default 1,000), for tiny shards and
   for shards 64x larger; the goal is < 5 s, and the same time for both (no shard bytes are
   read or copied: they are hard-links).
@@ -178,8 +178,7 @@ def bench_ingest(work: Path, mib: float, repeat: int, verify_crc: bool) -> None:
 
         return run
 
-    crc = tfrecord._CRC
-    crc_name = getattr(crc, "__name__", "?")
+    crc_name = "the core's crc32c (hardware CRC instructions where the CPU has them)"
     print(
         f"ingest: {frames:,} frames, {in_bytes / 1e6:.0f} MB of TFRecord in 16 files; "
         f"CRC32C: {'checked with ' + crc_name if verify_crc else 'not checked'}"
